@@ -17,7 +17,7 @@ from .rope import (
     rope_sim_config,
     take_eval_link_poses,
 )
-from .rope_pulling import randomize_rope_colors, set_arm_top_down, top_down_rot
+from .rope_pulling import rope_materials, set_arm_top_down, top_down_rot
 from .scene import TopoBimanualEnv
 
 __all__ = ["TopoCableThreadingEnv", "lift_closure"]
@@ -124,6 +124,7 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
     def _load_task(self, options: dict):
         c = self.cable_config
         self.cable: Rope = build_rope(self.scene, c, "cable", sapien.Pose(p=[0.45, -0.7, c.radius]), fix_root_link=True)
+        self.register_dr_materials(rope_materials(self.cable))
         for j in range(self.grasp_link, c.num_joints):
             self.cable.articulation.active_joints[j].set_drive_properties(self.tip_stiffness, c.joint_damping)
         self.ring = build_ring(self.scene, self.ring_config, "ring", sapien.Pose(p=[0.46, 0.0, self.ring_config.center_height]))
@@ -223,10 +224,6 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
     def goal_pos(self) -> torch.Tensor:
         """Goal centre ``[B, 3]``, read from the goal marker's pose so restored env states carry it."""
         return self.goal_site.pose.p
-
-    def _randomize_visuals(self, env_idx: torch.Tensor) -> None:
-        super()._randomize_visuals(env_idx)
-        randomize_rope_colors(self, self.cable, env_idx)
 
     # ------------------------------------------------------------------ topology / evaluation
     def ring_loop(self) -> torch.Tensor:

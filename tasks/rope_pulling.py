@@ -118,6 +118,7 @@ class TopoRopePullingEnv(TopoBimanualEnv):
     def _load_task(self, options: dict):
         c = self.rope_config
         self.rope: Rope = build_rope(self.scene, c, "rope", sapien.Pose(p=[0.3, 0, c.radius + 0.002]))
+        self.register_dr_materials(rope_materials(self.rope))
         b = self.scene.create_actor_builder()
         mat = sapien.render.RenderMaterial(base_color=list(self.goal_rgba))
         # SAPIEN cylinders run along x; rotate the axis to z for a flat disc.
@@ -156,10 +157,6 @@ class TopoRopePullingEnv(TopoBimanualEnv):
     def goal_pos(self) -> torch.Tensor:
         """Goal centre ``[B, 3]``, read from the goal marker's pose so restored env states carry it."""
         return self.goal_site.pose.p
-
-    def _randomize_visuals(self, env_idx: torch.Tensor) -> None:
-        super()._randomize_visuals(env_idx)
-        randomize_rope_colors(self, self.rope, env_idx)
 
     # ------------------------------------------------------------------ topology / evaluation
     def _hv_loops(self):
@@ -200,28 +197,19 @@ class TopoRopePullingEnv(TopoBimanualEnv):
         return obs
 
 
-def randomize_rope_colors(env: TopoBimanualEnv, rope: Rope, env_idx: torch.Tensor) -> None:
-    """DR for a rope: jitter every link's colour (per env, same draw for all links) when DR is on.
+def rope_materials(rope: Rope) -> list[list]:
+    """Per env, the render materials of a rope's links, for :meth:`TopoBimanualEnv.register_dr_materials`.
 
-    Articulation links are not actors, so the base class's actor colour DR does not reach them.
+    Articulation links are not actors, so the rope is registered by its materials. The rope is built by one
+    builder for all envs, so on the GPU sim its envs share these materials (one look per episode batch).
     """
-    if not env.dr.enabled:
-        return
-    seeds = env._episode_seed if env._episode_seed is not None else np.zeros(env.num_envs, dtype=np.int64)
-    seeds = np.atleast_1d(np.asarray(seeds)).astype(np.int64)
-    base = np.asarray(rope.config.color, dtype=np.float32)
-    tip = np.asarray(rope.config.tip_color or rope.config.color, dtype=np.float32)
     links = rope.articulation.links
-    for i in env_idx.cpu().numpy():
-        rng = np.random.default_rng([int(seeds[i % len(seeds)]), int(i), 104729])
-        jitter = rng.uniform(-env.dr.color_jitter, env.dr.color_jitter, 3)
-        for k, link in enumerate(links):
-            objs = link._objs
-            ent = (objs[i] if len(objs) > 1 else objs[0]).entity
-            comp = ent.find_component_by_type(sapien.render.RenderBodyComponent)
-            if comp is None:
-                continue
-            rgba = (tip if k == len(links) - 1 else base).copy()
-            rgba[:3] = np.clip(rgba[:3] + jitter, 0, 1)
-            for shape in comp.render_shapes:
-                shape.material.base_color = rgba.tolist()
+    n = max(len(link._objs) for link in links)
+    per_env = []
+    for e in range(n):
+        mats = []
+        for link in links:
+            comp = link._objs[e if len(link._objs) > 1 else 0].entity.find_component_by_type(sapien.render.RenderBodyComponent)
+            mats += [] if comp is None else [s.material for s in comp.render_shapes]
+        per_env.append(mats)
+    return per_env

@@ -2,7 +2,8 @@
 
 A task subclasses :class:`TopoBimanualEnv` and declares only what is specific to it:
 
-- ``_load_task(options)``: build its actors (use :meth:`register_dr_actor` for colour randomization),
+- ``_load_task(options)``: build its actors (:meth:`register_dr_actor` / :meth:`register_dr_materials` put
+  them under visual DR: colours, materials, procedural textures),
 - ``_initialize_task(env_idx, options)``: randomize them (and, if it wants, the robots' joints),
 - ``_hv_loops()``: the virtual loop ``L_t`` and obstacle loop ``O`` as closed polylines ``[B, N, 3]``,
 - ``_evaluate_task(hv)``: the task's success terms (``success`` required),
@@ -30,6 +31,8 @@ from mani_skill.utils.building.ground import build_ground
 from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
+
+from .appearance import TEXTURE_KINDS, MaterialGroup, attach_solid_textures, paint_group
 
 __all__ = [
     "DomainRandomizationConfig", "PandaIK", "TopoBimanualEnv", "ARM_CHAIN_LINKS", "look_at_pose", "forward_gripper_rot",
@@ -60,7 +63,8 @@ class DomainRandomizationConfig:
     color_jitter: float = 0.25
     """Uniform jitter of each RGB channel of registered actors (absolute, colours clipped to [0, 1])."""
     table_colors: bool = True
-    """Draw the table colour uniformly from the RGB cube (strong variation, the largest image area)."""
+    """Draw the table colour uniformly from the RGB cube (strong variation, the largest image area);
+    False jitters it around its own colour like every other object."""
     roughness_range: tuple[float, float] = (0.2, 0.9)
     metallic_range: tuple[float, float] = (0.0, 0.4)
     camera_pos_noise: float = 0.04
@@ -75,6 +79,22 @@ class DomainRandomizationConfig:
     light_tint: float = 0.15
     """Per-channel multiplicative tint half-width of the directional lights."""
     ambient_range: tuple[float, float] = (0.15, 0.45)
+    texture_prob: float = 0.5
+    """Per-episode probability that a material group (table, an object, the rope) gets a procedural texture
+    instead of a flat colour; 0 turns texture DR off (materials then keep no texture at all)."""
+    texture_size: int = 64
+    texture_kinds: tuple[str, ...] = TEXTURE_KINDS
+    texture_contrast: tuple[float, float] = (0.3, 0.8)
+    """Range of the blend weight between the drawn colour and the pattern's second colour."""
+
+    def __post_init__(self):
+        if not 0.0 <= self.texture_prob <= 1.0:
+            raise ValueError(f"texture_prob must be in [0, 1], got {self.texture_prob}")
+        unknown = set(self.texture_kinds) - set(TEXTURE_KINDS)
+        if unknown or not self.texture_kinds:
+            raise ValueError(f"texture_kinds must be a non-empty subset of {TEXTURE_KINDS}, got {self.texture_kinds}")
+        if self.texture_size < 2:
+            raise ValueError(f"texture_size must be >= 2, got {self.texture_size}")
 
 
 def look_at_pose(eye: torch.Tensor, target: torch.Tensor, roll: torch.Tensor | None = None) -> Pose:
@@ -199,8 +219,8 @@ class TopoBimanualEnv(BaseEnv):
         self.dr = domain_randomization
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.camera_width, self.camera_height = int(camera_width), int(camera_height)
-        self._dr_actors: list[tuple[Actor, list]] = []
-        self._dr_lights: list[tuple[Any, np.ndarray]] = []
+        self._dr_groups: list[MaterialGroup] = []
+        self._dr_lights: list[tuple[int, Any, np.ndarray]] = []
         self._ik: PandaIK | None = None
         super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
 
@@ -239,7 +259,7 @@ class TopoBimanualEnv(BaseEnv):
         return [[x, y, z], [x, -y, z]]
 
     def _load_scene(self, options: dict):
-        self._dr_actors = []
+        self._dr_groups = []
         hx, hy, hz = self.table_half_size
         tables = []
         for i in range(self.num_envs):  # one builder per env: each env owns its material (per-env DR colours)
@@ -250,7 +270,7 @@ class TopoBimanualEnv(BaseEnv):
             b.set_scene_idxs([i])
             tables.append(b.build_static(name=f"table_{i}"))
         self.table = Actor.merge(tables, name="table")
-        self._table_base_rgba = np.asarray(self.table_rgba, dtype=np.float32)
+        self._dr_groups.append(MaterialGroup.of([_materials_of(t) for t in self.table._objs], free_color=self.dr.table_colors))
         self.ground = build_ground(self.scene, altitude=-self.table_height)
         if self.robot_base_z < -0.05:  # robots stand on pedestals beside the table
             pb = self.scene.create_actor_builder()
@@ -265,13 +285,15 @@ class TopoBimanualEnv(BaseEnv):
         mb.initial_pose = sapien.Pose()
         self.camera_mount = mb.build_kinematic(name="scene_camera_mount")
         self._load_task(options)
+        if self.dr.enabled and self.dr.texture_prob > 0:
+            attach_solid_textures(self._dr_groups)  # before the first render, or swaps are ignored
 
     def _load_lighting(self, options: dict):
         """Default ManiSkill lighting, but keeping handles on the lights so DR can re-draw them."""
         self.scene.set_ambient_light([0.3, 0.3, 0.3])
         self._dr_lights = []
         specs = [([1, 1, -1], [1.0, 1.0, 1.0], self.enable_shadow), ([0, 0, -1], [1.0, 1.0, 1.0], False)]
-        for sub_scene in self.scene.sub_scenes:
+        for sub, sub_scene in enumerate(self.scene.sub_scenes):
             for direction, color, shadow in specs:
                 entity = sapien.Entity()
                 entity.name = "directional_light"
@@ -283,17 +305,18 @@ class TopoBimanualEnv(BaseEnv):
                 light.shadow_half_size = 5.0
                 light.pose = sapien.Pose([0, 0, 0], sapien.math.shortest_rotation([1, 0, 0], direction))
                 sub_scene.add_entity(entity)
-                self._dr_lights.append((light, np.asarray(color, dtype=np.float32)))
+                self._dr_lights.append((sub, light, np.asarray(color, dtype=np.float32)))
 
-    def register_dr_actor(self, actor: Actor, rgba: Sequence[float]) -> None:
-        """Let DR jitter ``actor``'s material colours (each around its own colour at registration; ``rgba``
-        is kept for callers' readability). Build the actor per env (``set_scene_idxs``) for per-env colours."""
-        # Remember every material's own colour (per env object) so multi-material actors keep their look.
-        bases = []
-        for obj in actor._objs:
-            mats = list({id(m): m for m in _materials_of(obj)}.values())
-            bases.append([(m, np.asarray(m.base_color, dtype=np.float32)) for m in mats])
-        self._dr_actors.append((actor, bases))
+    def register_dr_actor(self, actor: Actor, rgba: Sequence[float] | None = None) -> None:
+        """Let DR re-draw ``actor``'s look each episode: one colour offset for all its materials (each
+        around its own colour at registration), roughness, metallic and maybe a texture. ``rgba`` is kept
+        for callers' readability. Build the actor per env (``set_scene_idxs``) for per-env looks."""
+        self.register_dr_materials([_materials_of(obj) for obj in actor._objs])
+
+    def register_dr_materials(self, per_env_materials: Sequence[Sequence]) -> None:
+        """As :meth:`register_dr_actor` for materials that are not one actor's (a rope's links):
+        ``per_env_materials[e]`` lists env ``e``'s materials, or one list shared by all envs."""
+        self._dr_groups.append(MaterialGroup.of(per_env_materials))
 
     # ------------------------------------------------------------------ task hooks
     def _load_task(self, options: dict) -> None:
@@ -401,28 +424,17 @@ class TopoBimanualEnv(BaseEnv):
             render_cams = cam.camera._render_cameras
             for k, i in enumerate(idx):
                 render_cams[i if len(render_cams) > 1 else 0].set_fovy(float(fovs[k]), compute_x=True)
+        n_sub = len(self.scene.sub_scenes)
         for k, i in enumerate(idx):
-            if cfg.table_colors:
-                objs = self.table._objs
-                color = np.concatenate([rngs[k].uniform(0.15, 0.95, 3), [1.0]]).tolist()
-                for mat in _materials_of(objs[i] if len(objs) > 1 else objs[0]):
-                    mat.base_color = color
-                    mat.roughness = float(rngs[k].uniform(*cfg.roughness_range))
-            for _actor, bases in self._dr_actors:
-                for mat, base in bases[i if len(bases) > 1 else 0]:
-                    color = base.copy()
-                    color[:3] = np.clip(color[:3] + rngs[k].uniform(-cfg.color_jitter, cfg.color_jitter, 3), 0, 1)
-                    mat.base_color = color.tolist()
-                    mat.roughness = float(rngs[k].uniform(*cfg.roughness_range))
-                    mat.metallic = float(rngs[k].uniform(*cfg.metallic_range))
-        r0 = rngs[0]
-        # Lights live per sub-scene; on CPU (one env per process) this is per env.
-        for light, color in self._dr_lights:
-            scale = r0.uniform(*cfg.light_intensity_range) * (1 + r0.uniform(-cfg.light_tint, cfg.light_tint, 3))
-            light.color = (color * scale).tolist()
-        amb = r0.uniform(*cfg.ambient_range)
-        for sub_scene in self.scene.sub_scenes:
-            sub_scene.render_system.ambient_light = [amb, amb, amb]
+            for group in self._dr_groups:
+                paint_group(group, int(i), rngs[k], cfg)
+            # Lights live per sub-scene: one per env on the CPU and on the GPU sim (not in GUI single-scene mode).
+            for sub, light, color in self._dr_lights:
+                if sub == (i if n_sub > 1 else 0):
+                    scale = rngs[k].uniform(*cfg.light_intensity_range) * (1 + rngs[k].uniform(-cfg.light_tint, cfg.light_tint, 3))
+                    light.color = (color * scale).tolist()
+            amb = rngs[k].uniform(*cfg.ambient_range)
+            self.scene.sub_scenes[i if n_sub > 1 else 0].render_system.ambient_light = [amb, amb, amb]
 
     def reset(self, seed=None, options=None):
         # cleared here too, not only in _initialize_episode: reset_to_env_states skips that hook

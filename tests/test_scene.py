@@ -126,6 +126,54 @@ def test_domain_randomization_changes_pixels_not_physics():
         dr.close()
 
 
+def test_texture_dr_paints_patterns_reproducibly_and_keeps_physics():
+    """texture_prob=1 draws the same colours as texture_prob=0 (same generator stream) plus patterns: the
+    image differs, has more edges, and the textures swap per episode (SAPIEN ignores a texture first set
+    after the first render, which is why every DR material carries one from load time)."""
+    from topovla_ms.tasks.scene import DomainRandomizationConfig
+
+    flat = _make(domain_randomization=DomainRandomizationConfig(enabled=True, texture_prob=0.0))
+    tex = _make(domain_randomization=DomainRandomizationConfig(enabled=True, texture_prob=1.0))
+    try:
+        def look(env, seed):
+            env.reset(seed=seed)
+            return env.unwrapped.render_scene_rgb()[0].float()
+
+        def edges(img):
+            return (img[1:] - img[:-1]).abs().mean() + (img[:, 1:] - img[:, :-1]).abs().mean()
+
+        a_flat, a_tex = look(flat, 5), look(tex, 5)
+        torch.testing.assert_close(_physics_state(flat), _physics_state(tex))
+        assert (a_flat - a_tex).abs().mean() > 3.0
+        assert edges(a_tex) > edges(a_flat)
+        b_tex = look(tex, 6)
+        assert (b_tex - a_tex).abs().mean() > 5.0
+        torch.testing.assert_close(look(tex, 5), a_tex)  # swapped back exactly
+    finally:
+        flat.close()
+        tex.close()
+
+
+def test_texture_patterns_and_config_checks():
+    from topovla_ms.tasks.appearance import TEXTURE_KINDS, pattern, textured_rgba
+    from topovla_ms.tasks.scene import DomainRandomizationConfig
+
+    for kind in TEXTURE_KINDS:
+        p = pattern(np.random.default_rng(0), 32, kind)
+        assert p.shape == (32, 32) and p.dtype == np.float32
+        assert p.min() >= 0.0 and p.max() <= 1.0 and p.std() > 0.05, kind
+    img = textured_rgba(np.random.default_rng(1), np.array([0.2, 0.4, 0.6, 1.0], np.float32), 16, TEXTURE_KINDS, (0.5, 0.5))
+    assert img.shape == (16, 16, 4) and img.dtype == np.uint8 and (img[..., 3] == 255).all()
+    np.testing.assert_array_equal(img, textured_rgba(np.random.default_rng(1), np.array([0.2, 0.4, 0.6, 1.0], np.float32),
+                                                     16, TEXTURE_KINDS, (0.5, 0.5)))
+    with pytest.raises(ValueError, match="unknown texture kind"):
+        pattern(np.random.default_rng(0), 8, "marble")
+    with pytest.raises(ValueError, match="texture_prob"):
+        DomainRandomizationConfig(texture_prob=1.5)
+    with pytest.raises(ValueError, match="texture_kinds"):
+        DomainRandomizationConfig(texture_kinds=("marble",))
+
+
 def _project(params, x: torch.Tensor) -> torch.Tensor:
     e, k = params["extrinsic_cv"][0], params["intrinsic_cv"][0]
     cam = e[:, :3] @ x + e[:, 3]
