@@ -124,11 +124,13 @@ class Rope:
                 raw = raw.clone()
                 raw[..., :3] -= self.scene.scene_offsets[self.articulation._scene_idxs][:, None]
             return raw
-        per_env = []
-        for objs in zip(*[l._objs for l in self._links]):
-            poses = [o.entity_pose for o in objs]
-            per_env.append([np.concatenate([p.p, p.q]) for p in poses])
-        return torch.as_tensor(np.asarray(per_env, dtype=np.float32), device=self.device)
+        per_env = list(zip(*[l._objs for l in self._links]))
+        out = np.empty((len(per_env), len(self._links), 7), dtype=np.float32)
+        for e, objs in enumerate(per_env):  # CPU sim: one env per process, ~2 us a link
+            for k, o in enumerate(objs):
+                pose = o.entity_pose
+                out[e, k, :3], out[e, k, 3:] = pose.p, pose.q
+        return torch.from_numpy(out).to(self.device)
 
     def centreline(self, link_poses: torch.Tensor | None = None) -> torch.Tensor:
         """World centreline ``[B, num_links + 1, 3]`` from the link poses: both ends and every joint.

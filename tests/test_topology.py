@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -517,3 +518,30 @@ def test_small_input_path_dtypes_and_grid_broadcast():
     assert torch.allclose(got.value, ref.value, atol=1e-11, rtol=0)
     one = hv_signature(a, b)  # unbatched: 0-d results
     assert one.hv.shape == () and one.value.shape == () and one.valid.shape == ()
+
+
+def test_compiled_small_loop_matches_numpy_kernel(monkeypatch):
+    """The Numba loop (default CPU per-step path) and the numpy whole-array kernel compute the same
+    linking sums and distances, broadcast either way, NaN included; TOPOVLA_TOPOLOGY_JIT=0 selects numpy."""
+    from topovla_ms import linking_jit, topology
+
+    assert linking_jit.available(), "numba is a dependency: the compiled kernel must build here"
+    rng = np.random.default_rng(3)
+    for trial in range(80):
+        n, m = int(rng.integers(3, 40)), int(rng.integers(3, 40))
+        ba, bb = [(1, 1), (3, 1), (1, 3), (2, 2)][trial % 4]
+        a, b = rng.normal(size=(ba, n, 3)), rng.normal(size=(bb, m, 3)) * rng.uniform(0.2, 2.0)
+        if trial % 7 == 0:
+            a[-1, 2, 0] = np.nan
+        lk_j, d2_j = linking_jit.small_pairs(a, b)
+        with np.errstate(all="ignore"):
+            lk_n, d2_n = topology._small_pairs(a, b, True, True, ops=topology._NumpyOps)
+        np.testing.assert_allclose(lk_j, lk_n, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(d2_j, d2_n, atol=1e-13, rtol=1e-10)
+    a, b = _hopf(12)
+    fast = hv_signature(a, b)
+    monkeypatch.setenv("TOPOVLA_TOPOLOGY_JIT", "0")
+    assert not topology._jit_ready()
+    slow = hv_signature(a, b)
+    assert fast.hv.item() == slow.hv.item() == -1
+    assert fast.value.item() == pytest.approx(slow.value.item(), abs=1e-12)

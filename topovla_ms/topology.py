@@ -13,7 +13,8 @@ simulation step for every environment, so it is computed exactly (no quadrature)
   per-pair buffers. ``backend="auto"`` compiles only large CPU calls, and sends small ones (one env's
   loops inside a simulation step, <= 2048 segment pairs) to a third, single-pass kernel on exact corner
   differences (numpy on the CPU, where per-op dispatch is the whole cost). Not differentiable (piecewise
-  constant by nature): computed under ``no_grad``.
+  constant by nature): computed under ``no_grad``. With Numba installed, the CPU small-input path is one
+  compiled loop instead (``topovla_ms/linking_jit.py``, ~5x faster at one env's size).
 * ``min_segment_distance(a, b)`` is the smallest segment-segment distance between two closed polylines;
   a linking number is only meaningful away from contact.
 * ``hv_signature(loop, obstacle)`` combines both in one pass and returns an ``HvResult`` whose ``valid``
@@ -457,18 +458,51 @@ def _np64(x: Tensor) -> np.ndarray:
     return x.detach().to(torch.float64).numpy()
 
 
-def _small_cpu(a: Tensor, b: Tensor, want_lk: bool, want_dist: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """``_small_pairs`` in numpy for CPU tensors (numpy arrays out; callers wrap them)."""
+def _jit_ready() -> bool:
+    """Whether the Numba loop (``topovla_ms.linking_jit``) serves the CPU small-input path; set
+    ``TOPOVLA_TOPOLOGY_JIT=0`` to use the numpy kernel instead (same results to ~1e-12)."""
+    import os
+
+    if os.environ.get("TOPOVLA_TOPOLOGY_JIT", "1") == "0":
+        return False
+    from . import linking_jit
+
+    return linking_jit.available()
+
+
+def _small_np(a: np.ndarray, b: np.ndarray, want_lk: bool, want_dist: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The small-input kernel on numpy arrays: the compiled loop for float64 (both outputs, a few us),
+    else the numpy whole-array kernel (~60 ops: ~0.1-0.3 ms at one env's size)."""
+    if a.dtype == np.float64 and b.dtype == np.float64 and _jit_ready():
+        from . import linking_jit
+
+        return linking_jit.small_pairs(a, b)
     with np.errstate(all="ignore"):  # NaN/inf input propagates to NaN, as in torch, without warnings
-        return _small_pairs(a.detach().numpy(), b.detach().numpy(), want_lk, want_dist, ops=_NumpyOps)
+        return _small_pairs(a, b, want_lk, want_dist, ops=_NumpyOps)
 
 
-def _use_small(a: Tensor, b: Tensor, chunk_pairs: int | None, backend: str | None) -> bool:
-    """Whether ``auto`` sends this prepared call to the small-input kernel (validates ``backend``)."""
+def _small_cpu(a: Tensor, b: Tensor, want_lk: bool, want_dist: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The small-input kernel for CPU tensors (numpy arrays out; callers wrap them)."""
+    return _small_np(a.detach().numpy(), b.detach().numpy(), want_lk, want_dist)
+
+
+def _use_small(a: Tensor, b: Tensor, chunk_pairs: int | None, backend: str | None, as_f64: bool = False) -> bool:
+    """Whether ``auto`` sends this prepared call to the small-input kernel (validates ``backend``).
+
+    Up to ``_SMALL_PAIRS`` everywhere; on the CPU with the Numba loop, every float64 call below the
+    compile threshold too (``as_f64``: the caller casts to float64 itself): the loop keeps no per-pair
+    buffers and beats the eager planes at every size there (BENCHMARKS.md, "Linking number").
+    """
     backend = _default_backend() if backend is None else backend
     if backend not in _BACKENDS:
         raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
-    return backend == "auto" and chunk_pairs is None and max(a.shape[0], b.shape[0]) * a.shape[1] * b.shape[1] <= _SMALL_PAIRS
+    if backend != "auto" or chunk_pairs is not None:
+        return False
+    pairs = max(a.shape[0], b.shape[0]) * a.shape[1] * b.shape[1]
+    if pairs <= _SMALL_PAIRS:
+        return True
+    f64 = as_f64 or (a.dtype == torch.float64 and b.dtype == torch.float64)
+    return a.device.type == "cpu" and f64 and pairs < _AUTO_COMPILE_PAIRS and _jit_ready()
 
 
 def _small(a: Tensor, b: Tensor, want_lk: bool, want_dist: bool) -> tuple[Tensor | None, Tensor | None]:
@@ -733,10 +767,10 @@ def hv_signature(
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
         raise ValueError(f"tol must be a finite non-negative number, got {tol!r}")
     a, b, batch = _prepare(loop, obstacle, True, check_finite=False, cast=False)
-    if _use_small(a, b, chunk_pairs, backend) and a.device.type == "cpu":
+    if _use_small(a, b, chunk_pairs, backend, as_f64=True) and a.device.type == "cpu":
         # the per-sim-step path on the CPU: kernel and bookkeeping in numpy, four tensors out
-        with np.errstate(all="ignore"):  # NaN/inf input propagates to NaN, as in torch, without warnings
-            lk, d2 = _small_pairs(_np64(a), _np64(b), True, True, ops=_NumpyOps)
+        lk, d2 = _small_np(_np64(a), _np64(b), True, True)
+        with np.errstate(all="ignore"):  # NaN propagates without warnings
             dist = np.sqrt(d2)
             finite = np.isfinite(lk) & np.isfinite(dist)
             hv = np.where(finite, lk, 0.0).round()  # half to even, like torch.round
