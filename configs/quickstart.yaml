@@ -31,6 +31,7 @@ augment:                       # Algorithm 1 with pi_base: D_corr and D_cont
 train_vlm:                     # f_hv and f_way on D_nominal + D_corr + D_cont
   preset: configs/vlm/quickstart.yaml
   train: {steps: 300}
+  data: {balance: hv}          # every h^v class equally often (the h^v = 1 frames are ~20 % of D_train)
 
 eval_vlm:                      # Table II: f_hv accuracy on unseen simulator-labelled configurations
   configurations: 40

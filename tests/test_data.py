@@ -203,6 +203,30 @@ def test_replay_buffer_frames_match_episodes(tmp_path):
     assert info2.num_frames == 12 and only_corr.sample()["rgb"].shape == (3, 32, 32, 3)
 
 
+def test_balanced_sampler_draws_every_class_equally(tmp_path):
+    """balance_key="hv": each h^v value is drawn ~equally often however rare it is in the frames; the
+    uniform sampler follows the frame counts. Unknown keys are refused."""
+    root = _dataset(tmp_path / "d", [(9, "nominal", True), (40, "correction", True), (13, "continuation", True)])
+    uniform, _ = build_replay_buffer(root, LoaderConfig(chunk_size=2, image_size=(8, 8), draw_prompts=False,
+                                                        batch_size=6000, seed=1))
+    labels = uniform[:]["hv"].flatten()
+    values, counts = labels.unique(return_counts=True)
+    assert len(values) >= 2 and counts.min() < counts.max()  # imbalanced to begin with
+    balanced, _ = build_replay_buffer(root, LoaderConfig(chunk_size=2, image_size=(8, 8), draw_prompts=False,
+                                                         batch_size=6000, seed=1, balance_key="hv"))
+    got = balanced.sample()["hv"].flatten()
+    share = torch.stack([(got == v).float().mean() for v in values])
+    assert torch.allclose(share, torch.full_like(share, 1 / len(values)), atol=0.03), share
+    assert balanced.sampler.counts == {int(v): int(c) for v, c in zip(values, counts)}
+    plain = uniform.sample()["hv"].flatten()
+    expect = counts.float() / counts.sum()
+    assert torch.allclose(torch.stack([(plain == v).float().mean() for v in values]), expect, atol=0.03)
+    # frames of one class are drawn uniformly: every frame index shows up
+    assert balanced.sample()["frame_index"].unique().numel() == 40
+    with pytest.raises(ValueError, match="balance_key"):
+        LoaderConfig(balance_key="rgb")
+
+
 def test_replay_buffer_draws_prompts_at_read_time(tmp_path):
     root = _dataset(tmp_path / "d", [(10, "continuation", True)])
     calls = []

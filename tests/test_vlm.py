@@ -219,6 +219,8 @@ def test_unknown_or_unsupported_data_settings_are_errors():
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "targets": "peek", "val_dirs": ["y"]}})
     with pytest.raises(ValueError, match="needs folder and labels"):
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "real_labels": {"folder": "f"}}})
+    with pytest.raises(ValueError, match="data.balance must be"):
+        train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "balance": "rgb"}})
 
 
 

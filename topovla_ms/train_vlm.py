@@ -5,6 +5,8 @@ observation). Each frame is both an h^v example and a waypoint example (ground-t
 waypoints for nominal frames). Real-world adaptation: ``data.real_labels`` (or ``--real-images DIR
 --real-labels FILE``) mixes human-labelled h^v images into every batch at ``share`` (paper: ~5%). With
 ``data.val_dirs`` (held-out configurations) the eval hook logs h^v accuracy and waypoint error in pixels.
+``data.balance: hv`` samples every h^v class equally often: in D_train the frames with h^v != h* are the
+few before each correction (~20 % at quickstart scale), and a uniformly sampled VLM learns the majority.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
 
-DATA_KEYS = {"dirs", "val_dirs", "val_samples", "sources", "success_only", "real_labels", "scratch_dir", "targets"}
+DATA_KEYS = {"dirs", "val_dirs", "val_samples", "sources", "success_only", "real_labels", "scratch_dir", "targets",
+             "balance"}
 REAL_LABEL_KEYS = {"folder", "labels", "share", "instruction", "h_star"}
 
 
@@ -51,6 +54,9 @@ def check_data_section(data: Mapping[str, Any]) -> None:
                          f"masking points), got {targets!r}")
     if targets == "peek" and (data.get("real_labels") or data.get("val_dirs")):
         raise ValueError("data.real_labels and data.val_dirs apply to the h^v/waypoint VLM, not to PEEK targets")
+    if data.get("balance") not in (None, "hv"):
+        raise ValueError(f"data.balance must be null (uniform frames) or 'hv' (every h^v class equally often), "
+                         f"got {data.get('balance')!r}")
     real = data.get("real_labels")
     if real:
         bad = set(real) - REAL_LABEL_KEYS
@@ -61,8 +67,10 @@ def check_data_section(data: Mapping[str, Any]) -> None:
             raise ValueError(f"data.real_labels.share must lie in (0, 1), got {real.get('share')}")
 
 
-def _buffer(dirs, size: int, batch_size: int, data: Mapping[str, Any], seed: int, model_cfg: Any):
-    """Unprompted frames (the VLM sees the raw observation); PEEK targets add the loader's packed PEEK labels."""
+def _buffer(dirs, size: int, batch_size: int, data: Mapping[str, Any], seed: int, model_cfg: Any,
+            balance: str | None = None):
+    """Unprompted frames (the VLM sees the raw observation); PEEK targets add the loader's packed PEEK labels.
+    ``balance="hv"`` draws every h^v class equally often (validation buffers stay uniform)."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
 
     sources = data.get("sources")
@@ -72,7 +80,8 @@ def _buffer(dirs, size: int, batch_size: int, data: Mapping[str, Any], seed: int
     return build_replay_buffer(dirs, LoaderConfig(
         chunk_size=1, image_size=(size, size), batch_size=batch_size, draw_prompts=False,
         sources=tuple(sources) if sources else None, success_only=bool(data.get("success_only", True)),
-        seed=seed, scratch_dir=data.get("scratch_dir"), max_waypoints=model_cfg.max_waypoints, **extra,
+        seed=seed, scratch_dir=data.get("scratch_dir"), max_waypoints=model_cfg.max_waypoints,
+        balance_key=balance, **extra,
     ))
 
 
@@ -113,7 +122,7 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     real = data.get("real_labels")
     share = float(real.get("share", 0.05)) if real else 0.0
     counts = MixedSampler.split(batch_size, [1 - share, share])
-    buffer, info = _buffer(dirs, size, counts[0], data, seed, model_cfg)
+    buffer, info = _buffer(dirs, size, counts[0], data, seed, model_cfg, balance=data.get("balance"))
     if data.get("targets", "waypoints") == "peek":
         from topovla_ms.learners.sources import PEEK_KEYS
 
@@ -123,6 +132,9 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
                              f"batches; the dataset's batches lack {missing}")
     instructions = list(info.instructions)
     described: dict[str, Any] = {"episodes": info.num_episodes, "frames": info.num_frames}
+    if data.get("balance"):
+        buffer.sample()  # computes the class counts
+        described["balanced_over"] = {data["balance"]: {str(k): v for k, v in buffer.sampler.counts.items()}}
     sampler: Any = buffer
     if real:
         extra = load_hv_labels(real["folder"], real["labels"], image_size=size, instructions=instructions,

@@ -21,6 +21,7 @@ augment:
 train_vlm:
   preset: configs/vlm/quickstart.yaml
   train: {steps: 1000, lr: 1.0e-3}
+  data: {balance: hv}
 eval_vlm:
   configurations: 100
   image_size: 128

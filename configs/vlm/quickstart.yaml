@@ -29,4 +29,5 @@ data:
   val_samples: 256
   sources: null
   success_only: true
+  balance: null             # "hv": every h^v class equally often (the pipeline presets set it)
   real_labels: null         # {folder, labels, share: 0.05, instruction, h_star}: human-labelled real h^v images

@@ -60,6 +60,7 @@ class LoaderConfig:
     batch_size: int = 32
     seed: int = 0  # sampler generator seed
     scratch_dir: str | None = None  # where the memmap lives (kept); None: a temporary one, deleted at exit
+    balance_key: str | None = None  # e.g. "hv": sample every value of this frame field equally often
 
     def __post_init__(self) -> None:
         if self.chunk_size < 1:
@@ -77,6 +78,8 @@ class LoaderConfig:
             self.sources = tuple(self.sources)
         if self.batch_size < 1:
             raise ValueError("batch_size must be >= 1")
+        if self.balance_key is not None and self.balance_key not in BALANCE_KEYS:
+            raise ValueError(f"balance_key must be one of {BALANCE_KEYS} or None, got {self.balance_key!r}")
         if self.prompts not in PROMPT_MODES:
             raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {self.prompts!r}")
         if isinstance(self.peek_labels, Mapping):  # from YAML
@@ -91,6 +94,10 @@ class LoaderConfig:
         if self.peek_labels.max_mask_points > self.peek_max_mask_points:
             raise ValueError(f"peek_labels.max_mask_points={self.peek_labels.max_mask_points} exceeds "
                              f"peek_max_mask_points={self.peek_max_mask_points}")
+
+
+# integer per-frame fields a batch can be balanced over
+BALANCE_KEYS = ("hv", "h_star", "prompt_kind", "task_index")
 
 
 @dataclass
@@ -258,6 +265,8 @@ def build_replay_buffer(
     from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
     from torchrl.data.replay_buffers.samplers import RandomSampler
 
+    from topovla_ms.data.samplers import BalancedSampler
+
     cfg = cfg or LoaderConfig()
     if cfg.prompts != "ours" and prompt_fn is not None:
         raise ValueError(f"prompt_fn draws our waypoint prompts; it does not apply to prompts={cfg.prompts!r}")
@@ -269,7 +278,7 @@ def build_replay_buffer(
     gen = torch.Generator().manual_seed(int(cfg.seed))
     buffer = TensorDictReplayBuffer(
         storage=storage,
-        sampler=RandomSampler(),
+        sampler=RandomSampler() if cfg.balance_key is None else BalancedSampler(cfg.balance_key),
         batch_size=cfg.batch_size,
         transform=_transform(cfg, prompt_fn),
         generator=gen,
