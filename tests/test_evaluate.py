@@ -244,3 +244,94 @@ def test_bad_methods_and_checkpoints_are_clear_errors(ckpts, tmp_path):
     with pytest.raises(ValueError, match="once"):
         evaluate(cfg, [MethodSpec("oracle"), MethodSpec("oracle")], tmp_path / "o", progress=False)
     assert not (tmp_path / "o" / "trials.jsonl").exists()  # nothing ran
+
+
+class _BatchedFakeBox:
+    """Simulator-free stand-in for a batched (``physx_cuda``-shaped) Box Pickup env: ``num_envs`` envs in
+    one object, each with its own seed-determined schedule, so the evaluator's batch bookkeeping can be
+    checked without a GPU. Seed ``s``: a mismatched start (h^v = 1) iff ``s`` is odd, reaching h* = 0 at
+    step ``3 + s % 4``; success at step ``6 + s % 5`` unless ``s % 3 == 0`` (never)."""
+
+    task_name, h_star, control_freq = "box_pickup", 0, 20
+
+    def __init__(self, num_envs: int):
+        import gymnasium as gym
+        from topovla_ms.tasks import TopoBoxPickupEnv
+
+        self.unwrapped, self.num_envs, self.device = self, num_envs, torch.device("cpu")
+        self.instruction = TopoBoxPickupEnv.instruction
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, 14))
+        self.steps_seen: list[torch.Tensor] = []
+
+    @staticmethod
+    def expected(seed: int, horizon: int) -> dict:
+        succeeds = seed % 3 != 0
+        return {"success": succeeds, "length": 6 + seed % 5 if succeeds else horizon,
+                "mismatched_start": seed % 2 == 1, "reached_h_star": True}
+
+    def reset(self, seed=None, options=None):
+        seeds = torch.as_tensor([seed] if isinstance(seed, int) else list(seed))
+        assert len(seeds) == self.num_envs
+        self._s, self._t = seeds, 0
+        return {}, self._info()
+
+    def _info(self) -> dict:
+        s, t = self._s, self._t
+        hv = torch.where((s % 2 == 1) & (t < 3 + s % 4), 1, 0)
+        return {"hv": hv, "hv_valid": torch.ones_like(hv, dtype=torch.bool),
+                "success": (s % 3 != 0) & (t >= 6 + s % 5)}
+
+    def step(self, action):
+        assert tuple(action.shape) == (self.num_envs, 14) and torch.isfinite(action).all()
+        self.steps_seen.append(action.clone())
+        self._t += 1
+        info = self._info()
+        return {}, info["success"].float(), info["success"], torch.zeros_like(info["success"]), info
+
+    def render_scene_rgb(self):
+        img = torch.zeros(self.num_envs, IMAGE, IMAGE, 3, dtype=torch.uint8)
+        img[:, :, :, 0] = (self._s % 251).to(torch.uint8)[:, None, None]
+        img[:, 4:8, 4:8, 1] = 40 * self._t % 256
+        return img
+
+    def robot_state(self):
+        return torch.zeros(self.num_envs, 32) + self._s[:, None].float() * 1e-3
+
+    def close(self):
+        pass
+
+
+def test_batched_evaluation_matches_one_env_per_trial(ckpts, tmp_path, monkeypatch):
+    """The num_envs > 1 path (physx_cuda's shape), on a batched stand-in env since no GPU is at hand: every
+    method's batched rollout gives each trial the outcome it gets alone, the last batch is padded with
+    extra seeds whose results are dropped, and all reports are written."""
+    horizon = 24
+    made = []
+
+    def fake_env(cfg, num_envs=1):
+        made.append(_BatchedFakeBox(num_envs))
+        return made[-1]
+
+    monkeypatch.setattr(ev, "make_env", fake_env)
+    methods = [MethodSpec("base", vla=ckpts["vla"]), MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+               MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"])]
+    batched = small(trials=5, max_steps=horizon, num_envs=3, sim_backend="physx_cuda", videos=1)
+    paths = evaluate(batched, methods, tmp_path / "batched", progress=False)
+    assert made[0].num_envs == 3
+    rows = [json.loads(line) for line in (tmp_path / "batched" / "trials.jsonl").read_text().splitlines()]
+    assert sorted((r["method"], r["seed"]) for r in rows) == sorted((m.name, 7 + i) for m in methods for i in range(5))
+    for r in rows:
+        exp = _BatchedFakeBox.expected(r["seed"], horizon)
+        assert {k: r[k] for k in exp} == exp, r
+        if r["method"] == "ours":  # every update scored the VLM's h^v call for every env of the batch
+            assert r["hv_predictions"] > 0 and 0 <= r["hv_correct_predictions"] <= r["hv_predictions"]
+            assert sum(r["prompts"].values()) == r["hv_predictions"]
+    assert all(p.exists() for p in paths.values())
+    assert len(list((tmp_path / "batched" / "videos").glob("*.mp4"))) == 3  # seed 7, one per method
+    single = small(trials=5, max_steps=horizon, num_envs=1)
+    evaluate(single, methods[:1], tmp_path / "single", progress=False)
+    one = {r.seed: r for r in load_trials(tmp_path / "single" / "results.json")}
+    for r in rows:
+        if r["method"] == "base":
+            assert (r["success"], r["length"], r["reached_h_star"]) == (
+                one[r["seed"]].success, one[r["seed"]].length, one[r["seed"]].reached_h_star)
