@@ -32,6 +32,12 @@ train_vlm:                     # f_hv and f_way on D_nominal + D_corr + D_cont
   preset: configs/vlm/quickstart.yaml
   train: {steps: 300}
   data: {balance: hv}          # every h^v class equally often (the h^v = 1 frames are ~20 % of D_train)
+  hv_configurations:           # + h^v-only rows from random simulator-labelled configurations (seeds 300000+)
+    configurations: 150
+    image_size: 128
+    oracle_steps: 20           # k ~ U{0..20} noisy oracle steps, then r ~ U{0..10} random ones: varied arm poses
+    random_steps: 10
+    share: 0.3
 
 eval_vlm:                      # Table II: f_hv accuracy on unseen simulator-labelled configurations
   configurations: 40

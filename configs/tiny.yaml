@@ -31,6 +31,7 @@ train_vlm:
   model: {image_size: 48, stem_stride: 4, encoder_channels: [16, 32, 32], dim: 32, heads: 2, depth: 1, waypoint_depth: 1}
   train: {steps: 4, batch_size: 8, warmup_steps: 1, save_every: 0, eval_every: 0, plot: false}
   data: {balance: hv}
+  hv_configurations: {configurations: 2, image_size: 48, share: 0.25}
 train_vla:
   preset: configs/vla/quickstart.yaml
   model: {image_size: 48, stem_stride: 4, encoder_channels: [16, 32, 32], dim: 32, heads: 2, context_depth: 1, expert_depth: 1}

@@ -1,4 +1,5 @@
-"""Extra training data beside the simulation replay buffer: LeRobot recordings and human h^v labels.
+"""Extra training data beside the simulation replay buffer: LeRobot recordings, human h^v labels and
+simulator-labelled h^v configurations.
 
 Real-world adaptation (paper, Sec. VI-D): the VLA is further fine-tuned on a few real trajectories read
 from the LeRobot v3 format, and the VLM's training set gets human-labelled h^v images (about 5% of its
@@ -189,12 +190,44 @@ def load_hv_labels(folder: str | Path, labels: str | Path, *, image_size: int, i
         hv.append(value)
         h_star.append(int(hs))
         task.append(_task_index(str(instruction), instructions))
-    n = len(images)
+    return _hv_rows(torch.stack(images), task, hv, h_star, [True] * len(images))
+
+
+def load_hv_frames(dirs: Sequence[str | Path], *, image_size: int, instructions: list[str],
+                   hv_values: Sequence[int]) -> TensorDict:
+    """Every observation of simulator-labelled dataset folders (e.g. ``topovla_ms.vlm_eval``'s sampled
+    configurations) -> h^v-only training rows, like :func:`load_hv_labels` but labelled by the simulator.
+
+    Why: D_train's h^v != h* frames come from a handful of Algorithm-1 instances, so the h^v call sees
+    only a few distinct mismatched configurations; resets and oracle states of many random
+    configurations are cheap and carry exact labels. Their waypoints are unknown (no correction was
+    planned there), so they supervise the h^v call only. Frames whose h^v is invalid or outside
+    ``hv_values`` are left out.
+    """
+    from topovla_ms.data.loader import iter_frames
+
+    allowed = {int(v) for v in hv_values}
+    images, hv, h_star, task, valid = [], [], [], [], []
+    for f in iter_frames(list(dirs), success_only=False, image_size=(image_size, image_size)):
+        if f.hv_valid and f.hv in allowed:
+            images.append(torch.from_numpy(f.image))
+            hv.append(f.hv)
+            h_star.append(f.h_star)
+            task.append(_task_index(f.instruction, instructions))
+            valid.append(True)
+    if not images:
+        raise ValueError(f"no usable h^v frames (valid, h^v in {sorted(allowed)}) in {[str(d) for d in dirs]}")
+    return _hv_rows(torch.stack(images), task, hv, h_star, valid)
+
+
+def _hv_rows(rgb: torch.Tensor, task: list[int], hv: list[int], h_star: list[int], valid: list[bool]) -> TensorDict:
+    """h^v-only rows: the waypoint call's loss is masked (``has_waypoints = False``)."""
+    n = rgb.shape[0]
     return TensorDict(
-        rgb=torch.stack(images), task_index=torch.tensor(task), hv=torch.tensor(hv), h_star=torch.tensor(h_star),
+        rgb=rgb, task_index=torch.tensor(task), hv=torch.tensor(hv), h_star=torch.tensor(h_star),
         waypoints=torch.zeros(n, 1, 2), waypoints_len=torch.zeros(n, dtype=torch.long),
         prompt_kind=torch.zeros(n, dtype=torch.long), has_waypoints=torch.zeros(n, dtype=torch.bool),
-        hv_valid=torch.ones(n, dtype=torch.bool), batch_size=[n],
+        hv_valid=torch.tensor(valid, dtype=torch.bool), batch_size=[n],
     )
 
 

@@ -68,6 +68,11 @@ def test_tiny_pipeline_end_to_end_then_cached_then_partial_rerun(tmp_path):
         assert list((out / "evaluate" / "videos").glob("*.mp4"))
         aug = json.loads((out / "augment" / "_stage.json").read_text())["summary"]
         assert aug["corrections"] >= 1, aug  # a mismatched start was corrected to h*
+        vlm = json.loads((out / "train_vlm" / "_stage.json").read_text())["summary"]
+        assert vlm["hv_configurations"] == 2 and (out / "train_vlm" / "hv_configs" / "manifest.json").is_file()
+        saved = json.loads(next((out / "train_vlm" / "checkpoints").glob("step_*/train_config.json")).read_text())
+        assert saved["dataset"]["hv_frames"] >= 2 and saved["dataset"]["hv_frames_share"] == 0.25
+        assert saved["data"]["balance"] == "hv"
         # everything cached on a re-run
         again = run_pipeline(_tiny(), out_dir=out)
         assert all(o.skipped for o in again)
@@ -98,6 +103,12 @@ def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
         if name in stages:
             make_config(stages[name]["policy"], stages[name]["model"])
             TrainConfig.from_dict(stages[name]["train"])
+    if "train_vlm" in stages:
+        from topovla_ms.pipeline import HV_CONFIG_KEYS
+        from topovla_ms.train_vlm import check_data_section
+
+        check_data_section(stages["train_vlm"].get("data", {}))
+        assert set(stages["train_vlm"].get("hv_configurations") or {}) <= HV_CONFIG_KEYS
     ev = dict(stages["evaluate"])
     ev.pop("methods")
     load_config(EvalConfig, ev)

@@ -192,6 +192,38 @@ def test_cli_train_with_validation_and_real_labels(tmp_path):
     assert len(wps) == 2 and all(w.ndim == 2 and w.shape[1] == 2 for w in wps)
 
 
+def test_simulator_labelled_hv_frames_mix_in_as_hv_only_rows(tmp_path):
+    """data.hv_frames: every valid frame of labelled folders becomes an h^v-only row (waypoint loss masked),
+    mixed at its share beside D_train and beside real labels; bad settings are refused."""
+    from _learner_synthetic import write_dataset
+
+    from topovla_ms.data.loader import iter_frames
+    from topovla_ms.learners.sources import load_hv_frames
+    from topovla_ms.train_vlm import build_vlm_data
+
+    data = write_dataset(tmp_path / "data")
+    labelled = write_dataset(tmp_path / "configs", episodes=2, seed=20)
+    cfg = NativeVLMConfig(image_size=32, encoder_channels=(8, 16), dim=16, heads=2, depth=1, waypoint_depth=1)
+    rows = load_hv_frames([labelled], image_size=32, instructions=list(INSTRUCTIONS), hv_values=cfg.hv_values)
+    frames = [f for f in iter_frames(labelled, success_only=False) if f.hv_valid and f.hv in cfg.hv_values]
+    assert rows.batch_size[0] == len(frames) and rows["rgb"].shape[1:] == (32, 32, 3)
+    assert rows["hv"].tolist() == [f.hv for f in frames] and not rows["has_waypoints"].any()
+    folder, labels = _real_label_folder(tmp_path, [(f"r{i}.png", i % 2) for i in range(4)])
+    section = {"dirs": [str(data)], "hv_frames": {"dirs": [str(labelled)], "share": 0.5},
+               "real_labels": {"folder": str(folder), "labels": str(labels), "share": 0.25,
+                               "instruction": "pick up the box", "h_star": 0}}
+    sampler, _, _, described = build_vlm_data(cfg, section, batch_size=8, seed=0)
+    b = sampler.sample()
+    assert b.batch_size[0] == 8 and int((~b["has_waypoints"]).sum()) == 2 + 4  # real 25 % + hv frames 50 %
+    assert described["hv_frames"] == len(frames) and described["hv_frames_share"] == 0.5
+    from topovla_ms.train_vlm import train_vlm
+
+    with pytest.raises(ValueError, match="must stay below 1"):
+        train_vlm({"model": {}, "train": {}, "data": {**section, "hv_frames": {"dirs": ["x"], "share": 0.8}}})
+    with pytest.raises(ValueError, match="needs dirs"):
+        train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "hv_frames": {"share": 0.2}}})
+
+
 def test_mixed_sampler_shares_pads_waypoints_and_fills_flags():
     from topovla_ms.learners.sources import MixedSampler, TensorDictSampler
 

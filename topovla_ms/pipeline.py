@@ -153,8 +153,32 @@ def _training_sets(inputs: Mapping[str, Path]) -> list[Path]:
     return dirs
 
 
+HV_CONFIG_KEYS = {"task", "configurations", "seed", "share", "image_size", "mismatch_prob", "oracle_steps", "action_noise",
+                  "random_steps", "random_scale", "domain_randomization", "env_kwargs"}
+
+
 def _stage_train_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
-    return _train("vlm", section, _training_sets(inputs), out)
+    """f_hv and f_way on D_train; with ``hv_configurations`` also h^v-only rows from that many random
+    simulator-labelled configurations (sampled into ``out/hv_configs``, seeds disjoint from eval_vlm's)."""
+    section = copy.deepcopy(section)
+    hv_cfg = section.pop("hv_configurations", None)
+    summary: dict[str, Any] = {}
+    if hv_cfg:
+        from topovla_ms.vlm_eval import default_mismatch_prob, sample_configurations
+
+        hv_cfg = dict(hv_cfg)
+        unknown = set(hv_cfg) - HV_CONFIG_KEYS
+        if unknown:
+            raise ValueError(f"train_vlm.hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}")
+        task = hv_cfg.pop("task")
+        share = float(hv_cfg.pop("share", 0.25))
+        n = int(hv_cfg.pop("configurations", 200))
+        hv_cfg.setdefault("seed", 300_000)
+        hv_cfg.setdefault("mismatch_prob", default_mismatch_prob(task))
+        folder = sample_configurations(task, n, out=out / "hv_configs", progress=True, **hv_cfg)
+        section.setdefault("data", {})["hv_frames"] = {"dirs": [str(folder)], "share": share}
+        summary["hv_configurations"] = n
+    return {**_train("vlm", section, _training_sets(inputs), out), **summary}
 
 
 def _stage_eval_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -251,6 +275,8 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
             section = {**common, **section}
         if name in ("augment", "eval_vlm"):
             section = {"task": cfg["task"], **section}
+        if name == "train_vlm" and section.get("hv_configurations"):
+            section["hv_configurations"] = {"task": cfg["task"], **section["hv_configurations"]}
         if name == "evaluate":
             section = {"task": cfg["task"], **section}
             methods = section.get("methods", ["base", "peek", "ours"])

@@ -5,7 +5,9 @@ observation). Each frame is both an h^v example and a waypoint example (ground-t
 waypoints for nominal frames). Real-world adaptation: ``data.real_labels`` (or ``--real-images DIR
 --real-labels FILE``) mixes human-labelled h^v images into every batch at ``share`` (paper: ~5%). With
 ``data.val_dirs`` (held-out configurations) the eval hook logs h^v accuracy and waypoint error in pixels.
-``data.balance: hv`` samples every h^v class equally often: in D_train the frames with h^v != h* are the
+``data.hv_frames: {dirs, share}`` mixes in h^v-only rows from simulator-labelled folders (e.g. sampled
+configurations, ``topovla_ms.vlm_eval.sample_configurations``). ``data.balance: hv`` samples every h^v
+class equally often: in D_train the frames with h^v != h* are the
 few before each correction (~20 % at quickstart scale), and a uniformly sampled VLM learns the majority.
 """
 
@@ -39,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 DATA_KEYS = {"dirs", "val_dirs", "val_samples", "sources", "success_only", "real_labels", "scratch_dir", "targets",
-             "balance"}
+             "balance", "hv_frames"}
+HV_FRAME_KEYS = {"dirs", "share"}
 REAL_LABEL_KEYS = {"folder", "labels", "share", "instruction", "h_star"}
 
 
@@ -57,7 +60,21 @@ def check_data_section(data: Mapping[str, Any]) -> None:
     if data.get("balance") not in (None, "hv"):
         raise ValueError(f"data.balance must be null (uniform frames) or 'hv' (every h^v class equally often), "
                          f"got {data.get('balance')!r}")
+    extra_share = 0.0
+    hv_frames = data.get("hv_frames")
+    if hv_frames:
+        if targets == "peek":
+            raise ValueError("data.hv_frames trains the h^v call; it does not apply to PEEK targets")
+        if set(hv_frames) - HV_FRAME_KEYS or not hv_frames.get("dirs"):
+            raise ValueError(f"data.hv_frames needs dirs (optional share); got {sorted(hv_frames)}")
+        extra_share += float(hv_frames.get("share", 0.25))
+        if not 0.0 < float(hv_frames.get("share", 0.25)) < 1.0:
+            raise ValueError(f"data.hv_frames.share must lie in (0, 1), got {hv_frames.get('share')}")
     real = data.get("real_labels")
+    if real:
+        extra_share += float(real.get("share", 0.05))
+    if extra_share >= 1.0:
+        raise ValueError(f"data.real_labels.share + data.hv_frames.share must stay below 1, got {extra_share}")
     if real:
         bad = set(real) - REAL_LABEL_KEYS
         if bad or not {"folder", "labels"} <= set(real):
@@ -111,7 +128,7 @@ def vlm_metrics(model, processor, batch, image_hw: tuple[int, int]) -> dict[str,
 def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int,
                    processor_from: Path | None = None):
     """-> (sampler, processor, eval_fn or None, dataset description)."""
-    from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, load_hv_labels
+    from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, load_hv_frames, load_hv_labels
     from topovla_ms.learners.text import HashTokenizer
     from topovla_ms.learners.vla.processor import Processor
 
@@ -119,9 +136,11 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     dirs = list(data.get("dirs") or [])
     if not dirs:
         raise ValueError("no training data: give --data dataset folders")
-    real = data.get("real_labels")
+    real, hv_frames = data.get("real_labels"), data.get("hv_frames")
     share = float(real.get("share", 0.05)) if real else 0.0
-    counts = MixedSampler.split(batch_size, [1 - share, share])
+    hv_share = float(hv_frames.get("share", 0.25)) if hv_frames else 0.0
+    shares = [1 - share - hv_share, share, hv_share]
+    counts = MixedSampler.split(batch_size, shares)
     buffer, info = _buffer(dirs, size, counts[0], data, seed, model_cfg, balance=data.get("balance"))
     if data.get("targets", "waypoints") == "peek":
         from topovla_ms.learners.sources import PEEK_KEYS
@@ -136,12 +155,23 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
         buffer.sample()  # computes the class counts
         described["balanced_over"] = {data["balance"]: {str(k): v for k, v in buffer.sampler.counts.items()}}
     sampler: Any = buffer
+    sources: list[Any] = [buffer, None, None]
     if real:
         extra = load_hv_labels(real["folder"], real["labels"], image_size=size, instructions=instructions,
                                hv_values=model_cfg.hv_values, default_instruction=real.get("instruction"),
                                default_h_star=real.get("h_star"))
-        sampler = MixedSampler([buffer, TensorDictSampler(extra, counts[1], seed)], [1 - share, share], batch_size)
+        sources[1] = TensorDictSampler(extra, counts[1], seed)
         described.update(real_examples=int(extra.batch_size[0]), real_share=share)
+    if hv_frames:
+        frames = load_hv_frames(hv_frames["dirs"], image_size=size, instructions=instructions,
+                                hv_values=model_cfg.hv_values)
+        sources[2] = TensorDictSampler(frames, counts[2], seed + 2)
+        hv_counts = torch.unique(frames["hv"], return_counts=True)
+        described.update(hv_frames=int(frames.batch_size[0]), hv_frames_share=hv_share,
+                         hv_frames_classes={str(int(v)): int(c) for v, c in zip(*hv_counts)})
+    if real or hv_frames:
+        keep = [i for i, src in enumerate(sources) if src is not None]
+        sampler = MixedSampler([sources[i] for i in keep], [shares[i] for i in keep], batch_size)
     eval_fn: Callable | None = None
     if processor_from is not None:
         base = Processor.from_pretrained(processor_from)

@@ -22,6 +22,7 @@ train_vlm:
   preset: configs/vlm/quickstart.yaml
   train: {steps: 1000, lr: 1.0e-3}
   data: {balance: hv}
+  hv_configurations: {configurations: 300, image_size: 128, oracle_steps: 40}  # h^v = 1 only once threaded (mid-episode)
 eval_vlm:
   configurations: 100
   image_size: 128
