@@ -109,6 +109,11 @@ def available() -> bool:
             _KERNEL = kernel
         except Exception as e:  # ImportError, or a Numba/LLVM failure on an odd platform
             _FAILED = e
+            if not isinstance(e, ImportError):
+                import warnings
+
+                warnings.warn(f"the Numba h^v kernel failed to build ({type(e).__name__}: {e}); using the numpy "
+                              "kernel (same results, ~5x slower at one env's size)", RuntimeWarning, stacklevel=2)
     return _KERNEL is not None
 
 
