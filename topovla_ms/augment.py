@@ -46,6 +46,11 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress")
 
 
+# Box Pickup correction queries take 7-300 iterations (median ~20) at ~60-90 iterations/s on a quiet
+# core (BENCHMARKS.md, "Planning"); 400 leaves margin and makes a plan a function of its seed alone.
+RRT_DEFAULTS: dict[str, Any] = {"max_iters": 400, "time_limit_s": 60.0}
+
+
 @dataclass
 class AugmentConfig:
     """Settings of one `topovla augment` run."""
@@ -67,7 +72,9 @@ class AugmentConfig:
     num_random_candidates: int | None = None  # of those, random around the TCP (None: half); the rest task-informed
     candidate_std: float = 0.08  # m, spread of the random candidates around the active TCP
     collision_margin: float = 0.005
-    rrt: dict[str, Any] = field(default_factory=dict)  # JTRRTConfig overrides
+    # JTRRTConfig overrides. Default: bounded by iterations (~5 s quiet), not the clock, so that D_corr
+    # depends on the seed only and not on the machine's load; the 60 s wall-clock limit is a safety net.
+    rrt: dict[str, Any] = field(default_factory=dict)
     continue_steps: int = 60
     max_corrections_per_episode: int = 3
     mismatch_prob: float = 0.5  # Box Pickup: probability of an h^v_0 = 1 start
@@ -357,7 +364,7 @@ def correct_signature(env, cfg: AugmentConfig, x_tilde: Snapshot, h_star: int, g
     for k, target in enumerate(targets):
         if not bool(ik.success[k]):
             continue
-        rcfg = JTRRTConfig(**{"time_limit_s": 3.0, **cfg.rrt, "seed": int(torch.randint(1 << 30, (), generator=gen))})
+        rcfg = JTRRTConfig(**{**RRT_DEFAULTS, **cfg.rrt, "seed": int(torch.randint(1 << 30, (), generator=gen))})
         plan = JTRRTPlanner(checker, rcfg).plan(q0, target, quat)
         if not plan.success:
             continue
