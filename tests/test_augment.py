@@ -44,6 +44,38 @@ def test_mismatched_box_pickup_state_is_corrected(box_env, tmp_path):
     assert np.isfinite(ep.waypoints).all() and (ep.waypoints >= 0).all() and (ep.waypoints <= 1).all()
 
 
+def test_corrections_depend_on_the_seed_not_the_clock(box_env, tmp_path, monkeypatch):
+    """With the default iteration-bounded planner, a correction is a function of the state and the seed:
+    the same twice, and the same when the planner's clock runs 40x fast (a heavily loaded machine), where
+    a clock-bounded planner with a (here 0.2 s) limit gives up."""
+    from types import SimpleNamespace
+
+    import topovla_ms.planning.rrt as rrt
+
+    cfg = _cfg(tmp_path, num_candidates=1, rrt={})  # AugmentConfig's own planner defaults
+    env = box_env
+    env.reset(seed=5, options={"mismatch": True})
+    start = A.snapshot(env)
+
+    def correct(c=cfg):
+        A.restore(env, start)
+        seg = A.correct_signature(env, c, start, h_star=0, gen=torch.Generator().manual_seed(3))
+        return None if seg is None else torch.stack(seg.actions)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        first, again = correct(), correct()
+        real = rrt.time.perf_counter
+        monkeypatch.setattr(rrt, "time", SimpleNamespace(perf_counter=lambda: 40.0 * real()))
+        loaded = correct()
+        clock_bounded = correct(_cfg(tmp_path, num_candidates=1, rrt={"time_limit_s": 0.2, "max_iters": 3000}))
+    finally:
+        torch.set_num_threads(threads)
+    assert first is not None and torch.equal(first, again) and torch.equal(first, loaded)
+    assert clock_bounded is None  # a clock-bounded planner's outcome is the machine's load's
+
+
 def test_continuation_fallback_reaches_subgoal(box_env, tmp_path, monkeypatch):
     cfg = _cfg(tmp_path, continue_steps=70)
     env = box_env

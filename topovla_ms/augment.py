@@ -43,7 +43,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "cable_threading": dict(active_arm=1, perturb_std=0.03, touch_ok=("cable",)),
     "rope_pulling": dict(active_arm=1, perturb_std=0.04, touch_ok=("rope",)),
 }
-_NOT_IN_KEY = ("episodes", "out", "resume", "progress")
+_NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
 
 
 # Box Pickup correction queries take 7-300 iterations (median ~20) at ~60-90 iterations/s on a quiet
@@ -75,6 +75,9 @@ class AugmentConfig:
     # JTRRTConfig overrides. Default: bounded by iterations (~5 s quiet), not the clock, so that D_corr
     # depends on the seed only and not on the machine's load; the 60 s wall-clock limit is a safety net.
     rrt: dict[str, Any] = field(default_factory=dict)
+    # torch intra-op threads while augmenting: results are bitwise reproducible for a fixed count (a
+    # different count changes float rounding, and closed-loop rollouts amplify it); 1 is also fastest here.
+    torch_threads: int = 1
     continue_steps: int = 60
     max_corrections_per_episode: int = 3
     mismatch_prob: float = 0.5  # Box Pickup: probability of an h^v_0 = 1 start
@@ -89,8 +92,8 @@ class AugmentConfig:
 
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
-        if self.episodes < 0 or self.perturb_every < 1 or self.num_candidates < 1:
-            raise ValueError("episodes >= 0, perturb_every >= 1 and num_candidates >= 1 required")
+        if self.episodes < 0 or self.perturb_every < 1 or self.num_candidates < 1 or self.torch_threads < 1:
+            raise ValueError("episodes >= 0, perturb_every >= 1, num_candidates >= 1 and torch_threads >= 1 required")
         if self.active_arm not in (None, 0, 1):
             raise ValueError(f"active_arm must be 0, 1 or None, got {self.active_arm}")
         if self.policy != "oracle" and not Path(self.policy).exists():
@@ -488,6 +491,8 @@ def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], An
     if not todo:
         return {**counts.summary(), "stored": len(writer.records)}
     env = env_factory(cfg)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads)
     try:
         gen = torch.Generator().manual_seed(cfg.seed)
         base = BasePolicy(cfg, env, gen)
@@ -502,6 +507,7 @@ def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], An
             atomic_write_json(prog_file, progress)
     finally:
         env.close()
+        torch.set_num_threads(threads)
     return {**counts.summary(), "stored": len(writer.records)}
 
 
