@@ -217,7 +217,7 @@ def test_balanced_sampler_draws_every_class_equally(tmp_path):
     got = balanced.sample()["hv"].flatten()
     share = torch.stack([(got == v).float().mean() for v in values])
     assert torch.allclose(share, torch.full_like(share, 1 / len(values)), atol=0.03), share
-    assert balanced.sampler.counts == {int(v): int(c) for v, c in zip(values, counts)}
+    assert balanced.sampler.class_counts(balanced.storage) == {int(v): int(c) for v, c in zip(values, counts)}
     plain = uniform.sample()["hv"].flatten()
     expect = counts.float() / counts.sum()
     assert torch.allclose(torch.stack([(plain == v).float().mean() for v in values]), expect, atol=0.03)

@@ -67,9 +67,9 @@ def check_data_section(data: Mapping[str, Any]) -> None:
             raise ValueError("data.hv_frames trains the h^v call; it does not apply to PEEK targets")
         if set(hv_frames) - HV_FRAME_KEYS or not hv_frames.get("dirs"):
             raise ValueError(f"data.hv_frames needs dirs (optional share); got {sorted(hv_frames)}")
-        extra_share += float(hv_frames.get("share", 0.25))
         if not 0.0 < float(hv_frames.get("share", 0.25)) < 1.0:
             raise ValueError(f"data.hv_frames.share must lie in (0, 1), got {hv_frames.get('share')}")
+        extra_share += float(hv_frames.get("share", 0.25))
     real = data.get("real_labels")
     if real:
         extra_share += float(real.get("share", 0.05))
@@ -152,8 +152,8 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     instructions = list(info.instructions)
     described: dict[str, Any] = {"episodes": info.num_episodes, "frames": info.num_frames}
     if data.get("balance"):
-        buffer.sample()  # computes the class counts
-        described["balanced_over"] = {data["balance"]: {str(k): v for k, v in buffer.sampler.counts.items()}}
+        counts_by_class = buffer.sampler.class_counts(buffer.storage)
+        described["balanced_over"] = {data["balance"]: {str(k): v for k, v in counts_by_class.items()}}
     sampler: Any = buffer
     sources: list[Any] = [buffer, None, None]
     if real:

@@ -31,6 +31,12 @@ class BalancedSampler(Sampler):
         self._weights = (1.0 / counts.double())[inverse]
         self.counts = {int(v): int(c) for v, c in zip(values, counts)}
 
+    def class_counts(self, storage) -> dict[int, int]:
+        """Frames per value of ``key`` in ``storage`` (what the weights equalise), without sampling."""
+        if self._weights is None or len(self._weights) != len(storage):
+            self._refresh(storage)
+        return dict(self.counts)
+
     def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         if len(storage) == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
