@@ -220,7 +220,7 @@ class TopoBimanualEnv(BaseEnv):
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.camera_width, self.camera_height = int(camera_width), int(camera_height)
         self._dr_groups: list[MaterialGroup] = []
-        self._dr_lights: list[tuple[int, Any, np.ndarray]] = []
+        self._dr_lights: dict[int, list[tuple[Any, np.ndarray]]] = {}  # sub-scene -> (light, base colour)
         self._ik: PandaIK | None = None
         super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
 
@@ -291,7 +291,7 @@ class TopoBimanualEnv(BaseEnv):
     def _load_lighting(self, options: dict):
         """Default ManiSkill lighting, but keeping handles on the lights so DR can re-draw them."""
         self.scene.set_ambient_light([0.3, 0.3, 0.3])
-        self._dr_lights = []
+        self._dr_lights = {}
         specs = [([1, 1, -1], [1.0, 1.0, 1.0], self.enable_shadow), ([0, 0, -1], [1.0, 1.0, 1.0], False)]
         for sub, sub_scene in enumerate(self.scene.sub_scenes):
             for direction, color, shadow in specs:
@@ -305,7 +305,7 @@ class TopoBimanualEnv(BaseEnv):
                 light.shadow_half_size = 5.0
                 light.pose = sapien.Pose([0, 0, 0], sapien.math.shortest_rotation([1, 0, 0], direction))
                 sub_scene.add_entity(entity)
-                self._dr_lights.append((sub, light, np.asarray(color, dtype=np.float32)))
+                self._dr_lights.setdefault(sub, []).append((light, np.asarray(color, dtype=np.float32)))
 
     def register_dr_actor(self, actor: Actor, rgba: Sequence[float] | None = None) -> None:
         """Let DR re-draw ``actor``'s look each episode: one colour offset for all its materials (each
@@ -429,10 +429,9 @@ class TopoBimanualEnv(BaseEnv):
             for group in self._dr_groups:
                 paint_group(group, int(i), rngs[k], cfg)
             # Lights live per sub-scene: one per env on the CPU and on the GPU sim (not in GUI single-scene mode).
-            for sub, light, color in self._dr_lights:
-                if sub == (i if n_sub > 1 else 0):
-                    scale = rngs[k].uniform(*cfg.light_intensity_range) * (1 + rngs[k].uniform(-cfg.light_tint, cfg.light_tint, 3))
-                    light.color = (color * scale).tolist()
+            for light, color in self._dr_lights.get(i if n_sub > 1 else 0, []):
+                scale = rngs[k].uniform(*cfg.light_intensity_range) * (1 + rngs[k].uniform(-cfg.light_tint, cfg.light_tint, 3))
+                light.color = (color * scale).tolist()
             amb = rngs[k].uniform(*cfg.ambient_range)
             self.scene.sub_scenes[i if n_sub > 1 else 0].render_system.ambient_light = [amb, amb, amb]
 
