@@ -206,7 +206,7 @@ class TopoBimanualEnv(BaseEnv):
     table_rgba = (0.82, 0.74, 0.62, 1.0)
 
     def __init__(
-        self, *args, robot_uids=("panda", "panda"), control_mode: str = "pd_ee_delta_pose",
+        self, *args, robot_uids=("panda", "panda"), control_mode: str | None = "pd_ee_delta_pose",
         robot_init_qpos_noise: float = 0.02, camera_width: int = 224, camera_height: int = 224,
         domain_randomization: bool | DomainRandomizationConfig = False, **kwargs,
     ):
@@ -222,6 +222,8 @@ class TopoBimanualEnv(BaseEnv):
         self._dr_groups: list[MaterialGroup] = []
         self._dr_lights: dict[int, list[tuple[Any, np.ndarray]]] = {}  # sub-scene -> (light, base colour)
         self._ik: PandaIK | None = None
+        # None is what ManiSkill's tools pass for "the default": ours, not the Panda's pd_joint_delta_pos
+        control_mode = "pd_ee_delta_pose" if control_mode is None else control_mode
         super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
 
     # ------------------------------------------------------------------ configs
@@ -406,12 +408,12 @@ class TopoBimanualEnv(BaseEnv):
             self.camera_mount.set_pose(look_at_pose(eye0, tgt0))
             return
         cfg = self.dr
-        # A generator seeded from the episode seed keeps DR reproducible without touching torch's global
-        # stream, so the physics initial state is identical whether DR is on or off.
-        seeds = self._episode_seed if self._episode_seed is not None else np.zeros(self.num_envs, dtype=np.int64)
-        seeds = np.atleast_1d(np.asarray(seeds)).astype(np.int64)
+        # Each env's generator is seeded by one draw from ManiSkill's per-env episode RNG: a seeded reset
+        # rebuilds that RNG from the seed (the same look again), an unseeded one (ManiSkillVectorEnv's
+        # auto-resets) lets it advance (a new look every episode). It is a numpy stream, not torch's
+        # global one, so the physics initial state is identical whether DR is on or off.
         idx = env_idx.cpu().numpy()
-        rngs = [np.random.default_rng([int(seeds[i % len(seeds)]), int(i), 7919]) for i in idx]
+        rngs = [np.random.default_rng([self._dr_episode_draw(int(i)), int(i), 7919]) for i in idx]
         u = lambda n: np.stack([r.uniform(-1.0, 1.0, n) for r in rngs]).astype(np.float32)  # noqa: E731
         eye = eye0 + torch.from_numpy(u(3)).to(self.device) * cfg.camera_pos_noise
         tgt = tgt0 + torch.from_numpy(u(3)).to(self.device) * cfg.camera_target_noise
@@ -434,6 +436,13 @@ class TopoBimanualEnv(BaseEnv):
                 light.color = (color * scale).tolist()
             amb = rngs[k].uniform(*cfg.ambient_range)
             self.scene.sub_scenes[i if n_sub > 1 else 0].render_system.ambient_light = [amb, amb, amb]
+
+    def _dr_episode_draw(self, env: int) -> int:
+        """This episode's DR seed for ``env``, drawn from ManiSkill's episode RNG (advances per reset)."""
+        rng = self._batched_episode_rng
+        if rng is None:  # only before ManiSkill's first reset
+            return 0
+        return int(rng[env].randint(2**31))
 
     def reset(self, seed=None, options=None):
         # cleared here too, not only in _initialize_episode: reset_to_env_states skips that hook

@@ -55,3 +55,61 @@ def test_seeded_episodes_in_one_env_equal_fresh_envs(env_id):
         diff = (seq - fresh).abs().max(-1).values
         bad = torch.nonzero(diff > 0).ravel()
         assert len(bad) == 0, f"seed {s}: state differs from step {int(bad[0])} (max {float(diff.max()):.3g})"
+
+
+def _look(env) -> np.ndarray:
+    """Env 0's drawn appearance: scene-camera pose, table colour, light colours, ambient light."""
+    u = env.unwrapped
+    table = u._dr_groups[0].for_env(0)[0][0]
+    lights = [light.color for light, _ in u._dr_lights[0]]
+    amb = u.scene.sub_scenes[0].render_system.ambient_light
+    return np.concatenate([u.camera_mount.pose.raw_pose[0].cpu().numpy(), table.base_color, *lights, amb])
+
+
+def _physics_state(env) -> dict[str, torch.Tensor]:
+    """Env states without the DR-moved camera mount."""
+    sd = env.unwrapped.get_state_dict()
+    out = {f"articulations/{k}": v.clone() for k, v in sd["articulations"].items()}
+    out.update({f"actors/{k}": v.clone() for k, v in sd["actors"].items() if k != "scene_camera_mount"})
+    return out
+
+
+def test_domain_randomization_redrawn_on_unseeded_resets_and_reproducible_when_seeded():
+    env = _make("TopoBoxPickup-v1", domain_randomization=True)
+    try:
+        env.reset(seed=3)
+        a = _look(env)
+        env.reset()
+        b = _look(env)
+        env.reset()
+        c = _look(env)
+        env.reset(seed=3)
+        a2 = _look(env)
+        state_dr = _physics_state(env)
+        env.reset()
+        b2 = _look(env)
+    finally:
+        env.close()
+    assert not np.allclose(a, b) and not np.allclose(b, c) and not np.allclose(a, c)  # a new look every episode
+    np.testing.assert_array_equal(a, a2)  # a seeded reset is reproducible...
+    np.testing.assert_array_equal(b, b2)  # ...and so is the unseeded sequence after it
+    # DR draws from its own stream: the seeded physics initial state is identical with DR off
+    plain = _make("TopoBoxPickup-v1")
+    try:
+        plain.reset(seed=3)
+        plain_state = _physics_state(plain)
+        assert plain_state.keys() == state_dr.keys()
+        for k in plain_state:
+            torch.testing.assert_close(plain_state[k], state_dr[k], rtol=0, atol=0, msg=k)
+    finally:
+        plain.close()
+
+
+def test_control_mode_none_is_the_documented_default():
+    """ManiSkill's tools (demo_random_action, replay) pass control_mode=None for "the env's default"."""
+    env = _make("TopoBoxPickup-v1", control_mode=None)
+    try:
+        assert env.unwrapped.control_mode == {"panda-0": "pd_ee_delta_pose", "panda-1": "pd_ee_delta_pose"}
+        assert [sp.shape for sp in env.action_space.values()] == [(7,), (7,)]
+    finally:
+        env.close()
