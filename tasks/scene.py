@@ -16,6 +16,7 @@ The base class owns the life cycle (robot placement, reset quirks of ``MultiAgen
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -110,6 +111,46 @@ def look_at_pose(eye: torch.Tensor, target: torch.Tensor, roll: torch.Tensor | N
     return Pose.create_from_pq(pose.p, quaternion_multiply(dq, pose.q))
 
 
+@contextlib.contextmanager
+def _urdf_attribute_noise_dropped():
+    """pytorch_kinematics' URDF parser writes one ``Unknown attribute "D"/"K"/"mu_coulomb"`` line per
+    ``<dynamics>`` extension of ManiSkill's Panda URDF to stderr: known noise. Other parser messages
+    (unknown tags, duplicated elements) still go to stderr."""
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+
+    previous = core.on_error
+
+    def on_error(message: str) -> None:
+        if not message.startswith("Unknown attribute"):
+            previous(message)
+
+    core.on_error = on_error
+    try:
+        yield
+    finally:
+        core.on_error = previous
+
+
+_CUDA_RENDER_DEVICE: bool | None = None
+
+
+def _default_render_backend(requested: str) -> str:
+    """ManiSkill's default render backend ("gpu") on a machine without a CUDA render device: ask for the
+    CPU renderer directly, which is what ManiSkill falls back to anyway after a warning per env."""
+    global _CUDA_RENDER_DEVICE
+    if requested not in ("gpu", "sapien_cuda", "cuda"):
+        return requested
+    if _CUDA_RENDER_DEVICE is None:
+        try:
+            sapien.Device("cuda")
+            _CUDA_RENDER_DEVICE = True
+        except RuntimeError as e:
+            if str(e) != 'failed to find device "cuda"':
+                raise
+            _CUDA_RENDER_DEVICE = False
+    return requested if _CUDA_RENDER_DEVICE else "sapien_cpu"
+
+
 class PandaIK:
     """Batched damped-least-squares IK of one Panda's TCP in its base frame, joint limits enforced.
 
@@ -122,7 +163,8 @@ class PandaIK:
 
         with open(urdf_path, "rb") as f:
             data = f.read()
-        self.chain = pk.build_serial_chain_from_urdf(data, ee_link).to(dtype=torch.float32, device=device)
+        with _urdf_attribute_noise_dropped():
+            self.chain = pk.build_serial_chain_from_urdf(data, ee_link).to(dtype=torch.float32, device=device)
         low, high = self.chain.get_joint_limits()
         self.low = torch.as_tensor(low, dtype=torch.float32, device=device)
         self.high = torch.as_tensor(high, dtype=torch.float32, device=device)
@@ -224,6 +266,7 @@ class TopoBimanualEnv(BaseEnv):
         self._ik: PandaIK | None = None
         # None is what ManiSkill's tools pass for "the default": ours, not the Panda's pd_joint_delta_pos
         control_mode = "pd_ee_delta_pose" if control_mode is None else control_mode
+        kwargs["render_backend"] = _default_render_backend(kwargs.get("render_backend", "gpu"))
         super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
 
     # ------------------------------------------------------------------ configs

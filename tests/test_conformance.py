@@ -113,3 +113,32 @@ def test_control_mode_none_is_the_documented_default():
         assert [sp.shape for sp in env.action_space.values()] == [(7,), (7,)]
     finally:
         env.close()
+
+
+def test_maniskill_demo_random_action_runs_our_ids_with_a_quiet_log(tmp_path):
+    """ManiSkill's own demo finds our ids through gymnasium's ``module:id`` syntax (README), runs a whole
+    episode in our default control mode, and the log has none of the known noise: no URDF ``Unknown
+    attribute`` lines, no per-env "sapien_cuda not found" warning."""
+    r = subprocess.run(
+        [sys.executable, "-m", "mani_skill.examples.demo_random_action", "-e", "topovla_ms.tasks:TopoBoxPickup-v1",
+         "-b", "physx_cpu", "--render-mode", "none", "-s", "0"],
+        cwd=tmp_path, capture_output=True, timeout=600, text=True,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Control mode {'panda-0': 'pd_ee_delta_pose', 'panda-1': 'pd_ee_delta_pose'}" in r.stdout
+    assert "truncated tensor([True])" in r.stdout  # ran to the time limit
+    assert "Unknown attribute" not in r.stderr and "sapien_cuda" not in r.stderr, r.stderr[-3000:]
+
+
+def test_urdf_noise_filter_keeps_other_parser_messages(capfd):
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+
+    from topovla_ms.tasks.scene import _urdf_attribute_noise_dropped
+
+    before = core.on_error
+    with _urdf_attribute_noise_dropped():
+        core.on_error('Unknown attribute "D" in /robot/joint/dynamics')
+        core.on_error('Unknown tag "transmission" in /robot')
+    assert core.on_error is before
+    err = capfd.readouterr().err
+    assert "Unknown tag" in err and "Unknown attribute" not in err
