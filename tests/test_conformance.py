@@ -142,3 +142,61 @@ def test_urdf_noise_filter_keeps_other_parser_messages(capfd):
     assert core.on_error is before
     err = capfd.readouterr().err
     assert "Unknown tag" in err and "Unknown attribute" not in err
+
+
+def test_record_episode_video_with_info_overlay_and_trajectory(tmp_path):
+    """The README's way to record our tasks: ManiSkill's RecordEpisode (through TopoRecordEpisode) with the
+    info overlay and a saved trajectory, over two episodes."""
+    import av
+    import h5py
+
+    from topovla_ms.video import TopoRecordEpisode
+
+    env = gym.make("TopoBoxPickup-v1", obs_mode="state", render_mode="rgb_array", num_envs=1,
+                   human_render_camera_configs=dict(width=128, height=128))
+    env = TopoRecordEpisode(env, str(tmp_path), save_trajectory=True, max_steps_per_video=10)
+    assert env.action_space.shape == (14,)
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        for _ in range(3):
+            env.step(env.action_space.sample())
+    env.close()
+    videos = sorted(tmp_path.glob("*.mp4"))
+    assert [v.name for v in videos] == ["0.mp4", "1.mp4"]
+    with av.open(str(videos[0])) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 4  # the reset frame and three steps
+    top = frames[-1][:40].astype(int)
+    green = (top[..., 1] > 180) & (top[..., 0] < 120) & (top[..., 2] < 120)
+    assert green.sum() > 50  # the overlay's green text (reward, success, hv, ...)
+    (traj,) = tmp_path.glob("*.h5")
+    with h5py.File(traj) as f:
+        assert f["traj_0/actions"].shape == (3, 14) and f["traj_1/actions"].shape == (3, 14)
+
+
+@pytest.mark.slow
+def test_collected_multi_episode_cable_dataset_replays_exactly(tmp_path):
+    """Two Cable Threading episodes collected in one env; the second, replayed by ManiSkill's tool in a fresh
+    process, lands on the recorded env states exactly. Before the fresh-scene-per-episode fix it diverged
+    at step 101 (cable joints up to 26 rad/s apart), hence the episode length."""
+    import h5py
+
+    from topovla_ms.collect import CollectConfig, collect
+    from topovla_ms.data.format import read_episode
+
+    cfg = CollectConfig(task="cable_threading", out=str(tmp_path / "d"), episodes=2, image_size=(16, 16),
+                        max_steps=105, keep_failed=True, progress=False)
+    assert collect(cfg).total_episodes == 2
+    path = tmp_path / "d" / "ep_000001.h5"
+    ep = read_episode(path)
+    assert ep.length == 105
+    r = subprocess.run(
+        [sys.executable, "-m", "topovla_ms.data.replay", "--traj-path", str(path), "--allow-failure", "--save-traj"],
+        cwd=tmp_path, capture_output=True, timeout=900,
+    )
+    assert r.returncode == 0, r.stderr.decode()[-3000:]
+    (replayed,) = (tmp_path / "d").glob("ep_000001.*.h5")
+    with h5py.File(replayed) as f:
+        for group in ("actors", "articulations"):
+            for name, states in ep.env_states[group].items():
+                np.testing.assert_array_equal(f[f"traj_0/env_states/{group}/{name}"][()], states, err_msg=name)
