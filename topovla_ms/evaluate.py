@@ -112,8 +112,10 @@ class EvalConfig:
             raise ValueError(f"image_size must be >= 8, got {self.image_size}")
         if not 0.0 <= self.mismatch_prob <= 1.0:
             raise ValueError(f"mismatch_prob must be in [0, 1], got {self.mismatch_prob}")
-        if self.num_envs > 1 and self.sim_backend != "physx_cuda":
-            raise ValueError("num_envs > 1 needs sim_backend='physx_cuda'; on the CPU use workers > 1")
+        if self.num_envs > 1 and self.sim_backend not in ("physx_cuda", "physx_cpu"):
+            raise ValueError("num_envs > 1 needs sim_backend='physx_cuda', or 'physx_cpu' (ManiSkill's CPU vector env)")
+        if self.num_envs > 1 and self.sim_backend == "physx_cpu" and self.workers > 1:
+            raise ValueError("on physx_cpu, num_envs > 1 already runs one process per env; use workers=1")
 
     def key(self) -> dict:
         """The fields that determine trial outcomes: a trial log is only reused under the same key."""
@@ -128,7 +130,12 @@ class EvalConfig:
 
 
 def make_env(cfg: EvalConfig, num_envs: int = 1):
-    """The task env through the dataset layer's factory (`collect.make_env`: flat [B, 14] actions, no obs)."""
+    """The task env through the dataset layer's factory (`collect.make_env`: flat [B, 14] actions, no obs);
+    `num_envs > 1` on physx_cpu: ManiSkill's CPU vector env, one process per env (`topovla_ms.vector_env`)."""
+    if num_envs > 1 and cfg.sim_backend == "physx_cpu":
+        from topovla_ms.vector_env import make_cpu_vector_env
+
+        return make_cpu_vector_env(cfg, num_envs)
     from topovla_ms.collect import CollectConfig
     from topovla_ms.collect import make_env as make_task_env
 
@@ -505,6 +512,8 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
         m.check_checkpoints()
     if cfg.num_envs > 1 and any(m.name == "ours-gt" for m in methods):
         raise ValueError("ours-gt plans corrections in one CPU env; evaluate it with num_envs=1 (workers > 1)")
+    if cfg.num_envs > 1 and cfg.sim_backend == "physx_cpu" and any(m.name == "oracle" for m in methods):
+        raise ValueError("the oracle reads the simulator in-process; on physx_cpu evaluate it with num_envs=1")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_key(out, cfg, methods)
