@@ -240,7 +240,7 @@ def test_bad_methods_and_checkpoints_are_clear_errors(ckpts, tmp_path):
     with pytest.raises(ValueError, match="unknown task"):
         EvalConfig(task="laundry")
     with pytest.raises(ValueError, match="physx_cuda"):
-        EvalConfig(num_envs=4)
+        EvalConfig(num_envs=4, sim_backend="gpu")  # physx_cpu batches through the CPU vector env
     with pytest.raises(ValueError, match="once"):
         evaluate(cfg, [MethodSpec("oracle"), MethodSpec("oracle")], tmp_path / "o", progress=False)
     assert not (tmp_path / "o" / "trials.jsonl").exists()  # nothing ran
