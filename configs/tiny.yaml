@@ -12,8 +12,8 @@ collect:
   env_kwargs: {mismatch_prob: 0.0}
 train_base:
   preset: configs/vla/quickstart.yaml
-  model: {image_size: 48, stem_stride: 4, encoder_channels: [16, 32, 32], dim: 32, heads: 2, context_depth: 1, expert_depth: 1}
-  train: {steps: 4, batch_size: 8, warmup_steps: 1, save_every: 0, plot: false}
+  model: {image_size: 48, stem_stride: 4, encoder_channels: [16, 32, 32], dim: 32, heads: 2, context_depth: 1, expert_depth: 1, image_shift: 2}
+  train: {steps: 4, batch_size: 8, warmup_steps: 1, save_every: 0, plot: false, ema_decay: 0.9}
   data: {stats_batches: 2}
 augment:
   episodes: 1
@@ -34,9 +34,9 @@ train_vlm:
   hv_configurations: {configurations: 2, image_size: 48, share: 0.25}
 train_vla:
   preset: configs/vla/quickstart.yaml
-  model: {image_size: 48, stem_stride: 4, encoder_channels: [16, 32, 32], dim: 32, heads: 2, context_depth: 1, expert_depth: 1}
-  train: {steps: 4, batch_size: 8, warmup_steps: 1, save_every: 0, plot: false}
-  data: {stats_batches: 2}
+  init: base                  # fine-tune pi_base on D_train (the architecture and statistics are pi_base's)
+  train: {steps: 4, batch_size: 8, warmup_steps: 1, save_every: 0, plot: false, ema_decay: 0.9}
+  data: {stats_batches: 2, nominal_share: 0.5}
 train_peek_vlm:
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm

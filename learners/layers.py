@@ -84,6 +84,28 @@ class ConvImageEncoder(nn.Module):
         return x.flatten(2).transpose(1, 2) + self.pos
 
 
+def random_shift(image: torch.Tensor, pad: int) -> torch.Tensor:
+    """DrQ's random-shift augmentation: ``float [B, C, S, S]`` -> the same shape, each image translated by
+    an integer offset in ``[-pad, pad]`` pixels per axis, edges replicated.
+
+    The cheapest augmentation that makes small from-scratch visuomotor encoders generalise across the few
+    demonstrations a CPU can learn from (DrQ, diffusion_policy's crop randomizer). Offsets come from torch's
+    global RNG, which the training loop seeds, so a run is reproducible; call it only in training.
+    """
+    if pad <= 0:
+        return image
+    b, _, h, w = image.shape
+    if h != w:
+        raise ValueError(f"random_shift expects square images, got {h}x{w}")
+    padded = torch.nn.functional.pad(image, (pad, pad, pad, pad), mode="replicate")
+    eps = 1.0 / (h + 2 * pad)
+    arange = torch.linspace(-1.0 + eps, 1.0 - eps, h + 2 * pad, device=image.device, dtype=image.dtype)[:h]
+    base = torch.stack(torch.meshgrid(arange, arange, indexing="xy"), -1)[None].expand(b, -1, -1, -1)
+    shift = torch.randint(0, 2 * pad + 1, (b, 1, 1, 2), device=image.device).to(image.dtype) * (2.0 * eps)
+    return torch.nn.functional.grid_sample(padded, base + shift, mode="nearest", padding_mode="zeros",
+                                           align_corners=False)
+
+
 def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
     """pi0's sine-cosine features of the flow-matching time ``t [B]`` in [0, 1] -> ``[B, dim]``."""
     if dim % 2:

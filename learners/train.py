@@ -51,6 +51,8 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.95)
     eps: float = 1e-8
     grad_clip: float = 1.0  # max global grad norm; <= 0 disables clipping
+    ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (decay warms up to this);
+    #                         checkpoints then hold the EMA weights, the ones inference uses (diffusion_policy)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast; weights and optimizer stay fp32)
     seed: int = 0
     device: str = "auto"  # "auto" = this rank's GPU if CUDA is available, else CPU
@@ -73,6 +75,8 @@ class TrainConfig:
             raise ValueError(f"lr must be a positive number, got {self.lr}")
         if self.warmup_steps < 0 or not 0 <= self.min_lr_ratio <= 1:
             raise ValueError("warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -305,6 +309,57 @@ def plot_loss_curve(metrics_file: str | Path, png: str | Path) -> Path:
     return Path(png)
 
 
+# ------------------------------------------------------------------------------------ EMA
+class WeightEMA:
+    """Exponential moving average of a model's floating-point state (parameters and buffers).
+
+    The decay warms up as ``1 - (1 + step)^-0.75`` (diffusion_policy's ``EMAModel`` with inv_gamma 1,
+    power 3/4) and is capped at ``max_decay``, so early averages do not drag in the random initialisation.
+    ``swapped(model)`` temporarily loads the averaged weights, for saving or evaluating.
+    """
+
+    def __init__(self, model: nn.Module, max_decay: float) -> None:
+        self.max_decay = float(max_decay)
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+
+    def decay(self, step: int) -> float:
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + step) ** -0.75))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int) -> None:
+        d = self.decay(step)
+        for k, v in model.state_dict().items():
+            if k in self.shadow:
+                self.shadow[k].lerp_(v.detach(), 1.0 - d)
+
+    class _Swap:
+        def __init__(self, ema: WeightEMA, model: nn.Module) -> None:
+            self.ema, self.model, self.saved = ema, model, None
+
+        def __enter__(self) -> nn.Module:
+            sd = self.model.state_dict()
+            self.saved = {k: sd[k].detach().clone() for k in self.ema.shadow}
+            self.model.load_state_dict(self.ema.shadow, strict=False)
+            return self.model
+
+        def __exit__(self, *exc: Any) -> None:
+            self.model.load_state_dict(self.saved, strict=False)
+
+    def swapped(self, model: nn.Module) -> WeightEMA._Swap:
+        return WeightEMA._Swap(self, model)
+
+
+class _NoSwap:
+    def __init__(self, model: nn.Module) -> None:
+        self.model = model
+
+    def __enter__(self) -> nn.Module:
+        return self.model
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+
 # ------------------------------------------------------------------------------------ the loop
 def train(
     model: nn.Module,
@@ -323,6 +378,7 @@ def train(
     ``resume``: True continues from ``<output_dir>/checkpoints/latest`` when one exists (a fresh start
     otherwise); a path continues from that checkpoint (which must exist). ``init_from``: start from a
     checkpoint's weights with a fresh optimizer and schedule (fine-tuning on an extra dataset).
+    With ``cfg.ema_decay > 0`` the checkpoints, and ``model`` when this returns, hold the EMA weights.
     ``processor`` (with ``save_pretrained``) is written into every checkpoint; ``preprocess`` defaults
     to ``processor.preprocess`` when the processor has one. ``extra_config`` (e.g. the data settings)
     is saved in ``train_config.json``.
@@ -359,6 +415,8 @@ def train(
 
     # --- resume
     step = 0
+    elapsed0 = 0.0  # training seconds of earlier invocations (a resumed run's wall clock continues)
+    ema: WeightEMA | None = None
     resume_from: Path | None = None
     if resume is True:
         resume_from = find_resume_checkpoint(out)
@@ -376,6 +434,12 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         step = int(state["step"])
+        elapsed0 = float(state.get("elapsed_s", 0.0))
+        if cfg.ema_decay > 0:  # the checkpoint's weights are the average; the raw ones live in the state file
+            ema = WeightEMA(model, cfg.ema_decay)
+            if "raw_model" not in state:
+                raise ValueError(f"{resume_from} was trained without EMA; resume it with train.ema_decay=0")
+            model.load_state_dict({k: v.to(device) for k, v in state["raw_model"].items()})
         if info.world_size == 1:
             _set_rng_state(state["rng"])
         else:
@@ -385,6 +449,8 @@ def train(
             metrics_file.write_text("".join(k + "\n" for k in kept))
     elif info.is_main and metrics_file.is_file():
         metrics_file.unlink()
+    if cfg.ema_decay > 0 and ema is None:
+        ema = WeightEMA(model, cfg.ema_decay)
 
     net: nn.Module = model
     if info.world_size > 1:
@@ -393,12 +459,19 @@ def train(
         net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None,
                   find_unused_parameters=cfg.ddp_find_unused_parameters)
 
+    def averaged():  # the weights inference uses: the EMA when there is one
+        return ema.swapped(model) if ema is not None else _NoSwap(model)
+
     def checkpoint(at: int) -> Path | None:
         path = None
         if info.is_main:
             state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": at,
-                     "rng": _rng_state(), "world_size": info.world_size}
-            path = save_checkpoint(ckpt_dir / f"step_{at:07d}", model, processor, cfg, state, extra_config)
+                     "rng": _rng_state(), "world_size": info.world_size,
+                     "elapsed_s": elapsed0 + time.perf_counter() - t_train}
+            if ema is not None:
+                state["raw_model"] = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            with averaged() as m:
+                path = save_checkpoint(ckpt_dir / f"step_{at:07d}", m, processor, cfg, state, extra_config)
             _prune(ckpt_dir, cfg.keep_last)
             if cfg.plot and metrics_file.is_file():
                 plot_loss_curve(metrics_file, out / PLOT_FILE)
@@ -409,9 +482,9 @@ def train(
         if eval_fn is None or not info.is_main:
             return
         model.eval()
-        with torch.no_grad():
+        with torch.no_grad(), averaged() as m:
             # None (a metric with nothing to measure yet) is left out rather than written as NaN
-            metrics = {f"eval/{k}": float(v) for k, v in eval_fn(model, at).items() if v is not None and math.isfinite(v)}
+            metrics = {f"eval/{k}": float(v) for k, v in eval_fn(m, at).items() if v is not None and math.isfinite(v)}
         model.train()
         with metrics_file.open("a") as f:
             f.write(json.dumps({"step": at, **metrics}) + "\n")
@@ -430,6 +503,7 @@ def train(
     last_loss = float("nan")
     t_log, n_log = time.perf_counter(), 0
     window: dict[str, float] = {}
+    t_train = time.perf_counter()
     model.train()
     while step < cfg.steps:
         raw = next(batches)
@@ -446,6 +520,8 @@ def train(
         optimizer.step()
         scheduler.step()
         step += 1
+        if ema is not None:
+            ema.update(model, step)
         last_loss = float(loss.detach())
         losses.append(last_loss)
         n_log += per_rank * info.world_size
@@ -459,7 +535,8 @@ def train(
             dt = time.perf_counter() - t_log
             n_steps = n_log // (per_rank * info.world_size)
             row = {"step": step, **{k: v / n_steps for k, v in window.items()}, "lr": scheduler.get_last_lr()[0],
-                   "grad_norm": float(grad_norm), "samples_per_s": n_log / max(dt, 1e-9)}
+                   "grad_norm": float(grad_norm), "samples_per_s": n_log / max(dt, 1e-9),
+                   "elapsed_s": round(elapsed0 + time.perf_counter() - t_train, 2)}
             with metrics_file.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             t_log, n_log, window = time.perf_counter(), 0, {}
@@ -472,6 +549,8 @@ def train(
     if losses or resume_from is None:
         evaluate(step)
         last_ckpt = checkpoint(step)
+    if ema is not None:  # the trained model is what was saved: the average
+        model.load_state_dict(ema.shadow, strict=False)
     return TrainResult(step=step, last_loss=last_loss, checkpoint=last_ckpt, output_dir=out, losses=losses)
 
 

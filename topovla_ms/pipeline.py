@@ -114,8 +114,9 @@ def _stage_collect(section: dict, inputs: Mapping[str, Path], out: Path) -> dict
             "episodes_per_minute": summary.episodes_per_minute}
 
 
-def _train(kind: str, section: dict, data_dirs: list[Path], out: Path) -> dict:
-    """Run `topovla train-vla` / `train-vlm`'s function on `data_dirs`, checkpoints in `out` (resumable)."""
+def _train(kind: str, section: dict, data_dirs: list[Path], out: Path, init_from: Path | None = None) -> dict:
+    """Run `topovla train-vla` / `train-vlm`'s function on `data_dirs`, checkpoints in `out` (resumable;
+    ``init_from``: start from that checkpoint's weights unless `out` already holds a checkpoint to resume)."""
     if kind == "vla":
         from topovla_ms.train_vla import train_vla as train_fn
     else:
@@ -124,8 +125,14 @@ def _train(kind: str, section: dict, data_dirs: list[Path], out: Path) -> dict:
     run = copy.deepcopy(section)
     run.setdefault("train", {})["output_dir"] = str(out)
     run.setdefault("data", {})["dirs"] = [str(d) for d in data_dirs]
-    res = train_fn(run, resume=True)
-    return {"step": res.step, "last_loss": res.last_loss, "checkpoint": str(res.checkpoint)}
+    from topovla_ms.learners.train import find_resume_checkpoint
+
+    if init_from is not None and find_resume_checkpoint(out) is None:
+        res = train_fn(run, init_from=init_from)
+    else:
+        res = train_fn(run, resume=True)
+    return {"step": res.step, "last_loss": res.last_loss, "checkpoint": str(res.checkpoint),
+            **({"init_from": str(init_from)} if init_from is not None else {})}
 
 
 def _stage_train_base(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -201,8 +208,15 @@ def _stage_eval_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dic
 
 
 def _stage_train_vla(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
-    # Initialised like the base policy (from scratch / the pretrained backbone), not from pi_base.
-    return _train("vla", section, _training_sets(inputs), out)
+    """Ours' VLA on D_train. ``init: scratch`` initialises it like the base policy (from scratch / the
+    pretrained backbone); ``init: base`` fine-tunes pi_base (its weights and normalisation statistics), so
+    the nominal skill is kept and the extra steps go to the prompted frames (docs/LEARNERS.md)."""
+    section = copy.deepcopy(section)
+    init = section.pop("init", "scratch")
+    if init not in ("scratch", "base"):
+        raise ValueError(f"train_vla.init must be 'scratch' or 'base', got {init!r}")
+    return _train("vla", section, _training_sets(inputs), out,
+                  init_from=inputs["train_base"] if init == "base" else None)
 
 
 def _stage_train_peek_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -256,7 +270,7 @@ _FNS = {
     "augment": (_stage_augment, ("train_base",)),
     "train_vlm": (_stage_train_vlm, ("collect", "augment")),
     "eval_vlm": (_stage_eval_vlm, ("train_vlm",)),
-    "train_vla": (_stage_train_vla, ("collect", "augment")),
+    "train_vla": (_stage_train_vla, ("collect", "train_base", "augment")),
     "train_peek_vlm": (_stage_train_peek_vlm, ("collect",)),
     "train_peek_vla": (_stage_train_peek_vla, ("collect",)),
 }

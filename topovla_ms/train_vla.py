@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 DATA_KEYS = {"dirs", "lerobot", "lerobot_share", "sources", "success_only", "draw_prompts", "stats_batches",
-             "scratch_dir", "max_waypoints", "prompts"}
+             "scratch_dir", "max_waypoints", "prompts", "nominal_share"}
 
 
 def check_data_section(data: Mapping[str, Any]) -> None:
@@ -48,6 +48,9 @@ def check_data_section(data: Mapping[str, Any]) -> None:
                          f"got {prompts!r}")
     if prompts != "ours" and data.get("lerobot"):
         raise ValueError("LeRobot recordings carry the images they were exported with; use them with prompts='ours'")
+    share = data.get("nominal_share")
+    if share is not None and not (isinstance(share, (int, float)) and 0.0 < float(share) < 1.0):
+        raise ValueError(f"data.nominal_share must be a number in (0, 1) or null, got {share!r}")
 
 
 def _world_size() -> int:
@@ -74,13 +77,18 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     counts = MixedSampler.split(batch_size, [1 - float(share), float(share)]) if dirs and lerobot and share is not None else [batch_size, batch_size]
     if dirs:
         sources = data.get("sources")
-        buffer, info = build_replay_buffer(dirs, LoaderConfig(
+        loader_cfg = LoaderConfig(
             chunk_size=model_cfg.chunk_size, image_size=(size, size), batch_size=counts[0],
             sources=tuple(sources) if sources else None, success_only=bool(data.get("success_only", True)),
             draw_prompts=bool(data.get("draw_prompts", True)), seed=seed, scratch_dir=data.get("scratch_dir"),
             max_waypoints=int(data.get("max_waypoints", 16)),
             prompts=data.get("prompts", "ours"),  # peek: the loader packs PEEK labels and draws PEEK's images
-        ))
+        )
+        if data.get("nominal_share") is not None:
+            buffer, info, mix = _nominal_mix(dirs, loader_cfg, float(data["nominal_share"]))
+            described.update(mix)
+        else:
+            buffer, info = build_replay_buffer(dirs, loader_cfg)
         for name, have, want in (("state", info.state_dim, model_cfg.state_dim), ("action", info.action_dim, model_cfg.action_dim)):
             if have != want:
                 raise ValueError(f"dataset {name} dim {have} != model.{name}_dim {want}")
@@ -117,6 +125,39 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
                               state_stats, action_stats)
     described["instructions"] = instructions
     return sampler, processor, described
+
+
+def _nominal_mix(dirs: list, cfg: Any, share: float):
+    """Two buffers, nominal frames and Algorithm 1's (correction + continuation) frames, mixed so that every
+    batch holds ``share`` nominal rows, whatever the sizes of D_corr and D_cont.
+
+    Sampled uniformly, D_train's nominal frames get fewer updates than D_nominal's frames got in pi_base's
+    run of the same length, and the final VLA loses nominal skill; a fixed share keeps their updates per
+    frame comparable. Without any non-nominal episode this is the plain nominal buffer.
+    """
+    from dataclasses import replace
+
+    from topovla_ms.data.format import SOURCES, Dataset
+    from topovla_ms.data.loader import build_replay_buffer
+    from topovla_ms.learners.sources import MixedSampler
+
+    allowed = set(cfg.sources or SOURCES)
+    aug_sources = tuple(s for s in SOURCES if s != "nominal" and s in allowed)
+    has_aug = any(Dataset(d).stored(success_only=cfg.success_only, sources=aug_sources) for d in dirs) if aug_sources else False
+    if "nominal" not in allowed or not has_aug:
+        buffer, info = build_replay_buffer(dirs, cfg)
+        return buffer, info, {"nominal_share": None}
+    n_nom, n_aug = MixedSampler.split(cfg.batch_size, [share, 1.0 - share])
+    nom, nom_info = build_replay_buffer(dirs, replace(cfg, sources=("nominal",), batch_size=n_nom))
+    aug, aug_info = build_replay_buffer(dirs, replace(cfg, sources=aug_sources, batch_size=n_aug, seed=cfg.seed + 1))
+    if list(nom_info.instructions) != list(aug_info.instructions):
+        raise ValueError(f"nominal and augmentation episodes carry different instructions ({nom_info.instructions} vs "
+                         f"{aug_info.instructions}); train them with data.nominal_share: null")
+    info = replace(nom_info, num_episodes=nom_info.num_episodes + aug_info.num_episodes,
+                   num_frames=nom_info.num_frames + aug_info.num_frames,
+                   episode_files=nom_info.episode_files + aug_info.episode_files)
+    return (MixedSampler([nom, aug], [share, 1.0 - share], cfg.batch_size), info,
+            {"nominal_share": share, "nominal_frames": nom_info.num_frames, "augment_frames": aug_info.num_frames})
 
 
 def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None) -> TrainResult:

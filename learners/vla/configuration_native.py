@@ -33,6 +33,7 @@ class NativeVLAConfig:
     expert_depth: int = 3  # action-expert decoder layers (self-attn over the chunk + cross-attn to context)
     mlp_ratio: float = 4.0  # feed-forward width / dim
     dropout: float = 0.0
+    image_shift: int = 0  # training-time random shift of the model input, in pixels per axis (0: off)
     text_vocab_size: int = 4096  # hash buckets of the instruction tokenizer
     text_max_len: int = 24  # instruction tokens kept
     # flow matching (pi0: t ~ Beta(1.5, 1) scaled to [0.001, 1], t = 1 is pure noise)
@@ -51,6 +52,8 @@ class NativeVLAConfig:
             raise ValueError(f"dim {self.dim} must be divisible by heads {self.heads}")
         if self.dim % 2:
             raise ValueError(f"dim must be even (sinusoidal time features), got {self.dim}")
+        if not 0 <= self.image_shift < self.image_size // 2:
+            raise ValueError(f"image_shift must be in [0, image_size / 2), got {self.image_shift}")
         for name in ("image_size", "state_dim", "action_dim", "chunk_size", "num_inference_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -24,6 +24,7 @@ from topovla_ms.learners.layers import (
     ConvImageEncoder,
     NativeCheckpointMixin,
     image_text_tokens,
+    random_shift,
     sinusoidal_embedding,
     transformer_decoder,
     transformer_encoder,
@@ -62,6 +63,8 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
 
     # ------------------------------------------------------------------------------------- pieces
     def encode_context(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.training and self.config.image_shift > 0:  # augmentation: training only, never at inference
+            batch = {**batch, "image": random_shift(batch["image"], self.config.image_shift)}
         image, text, text_pad = image_text_tokens(self.image_encoder, self.text_encoder, batch, self.type_embed[0],
                                                   self.type_embed[2])
         state = batch["state"]

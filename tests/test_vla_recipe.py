@@ -1,0 +1,106 @@
+"""The CPU VLA recipe's training-time pieces: random-shift augmentation (training only, seeded), EMA weights
+(checkpointed, resumable), and the nominal share of D_train batches."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _learner_synthetic import RepeatSampler, synthetic_examples, write_dataset
+from test_train import NoisyRegressor, _Crash, _CrashAfter, cfg
+from topovla_ms.learners.checkpoint import load_weights
+from topovla_ms.learners.layers import random_shift
+from topovla_ms.learners.train import TRAIN_STATE_FILE, WeightEMA, train
+from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
+from topovla_ms.learners.vla.modeling_native import NativeVLA
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_random_shift_moves_whole_images_by_at_most_pad_pixels_and_is_seeded():
+    img = torch.zeros(16, 1, 12, 12)
+    img[:, 0, 6, 5] = 1.0  # one bright pixel per image
+    torch.manual_seed(0)
+    a = random_shift(img, 2)
+    torch.manual_seed(0)
+    b = random_shift(img, 2)
+    assert torch.equal(a, b)  # reproducible under the training loop's seed
+    assert torch.equal(random_shift(img, 0), img)
+    moved = set()
+    for k in range(16):
+        (y, x), = torch.nonzero(a[k, 0]).tolist()  # still exactly one bright pixel: a translation, no blur
+        assert abs(y - 6) <= 2 and abs(x - 5) <= 2 and a[k].sum() == 1
+        moved.add((y - 6, x - 5))
+    assert len(moved) > 3  # offsets differ between the images of a batch
+    with pytest.raises(ValueError, match="image_shift"):
+        NativeVLAConfig(image_size=32, encoder_channels=(16, 32), dim=64, image_shift=16)
+
+
+def test_image_shift_applies_in_training_only():
+    torch.manual_seed(0)
+    c = dict(image_size=32, encoder_channels=(16, 32), dim=64, heads=4, context_depth=1, expert_depth=1)
+    shifted, plain = NativeVLA(NativeVLAConfig(**c, image_shift=3)), NativeVLA(NativeVLAConfig(**c))
+    plain.load_state_dict(shifted.state_dict())
+    batch = {"image": torch.rand(4, 3, 32, 32), "state": torch.randn(4, 32),
+             "text_ids": torch.randint(1, 100, (4, 24))}
+    shifted.eval(), plain.eval()
+    ctx_a, _ = shifted.encode_context(batch)
+    ctx_b, _ = plain.encode_context(batch)
+    torch.testing.assert_close(ctx_a, ctx_b)  # inference never sees the augmentation
+    shifted.train()
+    ctx_train, _ = shifted.encode_context(batch)
+    assert not torch.allclose(ctx_train, ctx_a)
+
+
+def test_ema_checkpoints_hold_the_average_and_resume_matches_an_uninterrupted_run(tmp_path):
+    data = synthetic_examples(8)
+    torch.manual_seed(1)
+    ref = NoisyRegressor()
+    init = {k: v.clone() for k, v in ref.state_dict().items()}
+    full = train(ref, RepeatSampler(data, 4), cfg(tmp_path, "full", ema_decay=0.9))
+    state = torch.load(full.checkpoint / TRAIN_STATE_FILE, weights_only=True)
+    saved = NoisyRegressor()
+    load_weights(saved, full.checkpoint)
+    # the checkpoint (and the returned model) hold the EMA weights; the raw ones live in the train state
+    for k, v in saved.state_dict().items():
+        torch.testing.assert_close(ref.state_dict()[k], v)
+        assert not torch.allclose(state["raw_model"][k], v)
+
+    part = NoisyRegressor()
+    part.load_state_dict(init)
+    sampler = RepeatSampler(data, 4)
+    with pytest.raises(_Crash):
+        train(part, _CrashAfter(sampler, 6), cfg(tmp_path, "split", save_every=6, ema_decay=0.9))
+    resumed = NoisyRegressor()
+    second = train(resumed, sampler, cfg(tmp_path, "split", ema_decay=0.9), resume=True)
+    assert second.losses == pytest.approx(full.losses[6:], rel=1e-5, abs=1e-7)
+    for k, v in ref.state_dict().items():
+        torch.testing.assert_close(resumed.state_dict()[k], v)
+    rows = (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()
+    assert all('"elapsed_s"' in r for r in rows)
+
+
+def test_ema_decay_warms_up_and_is_capped():
+    ema = WeightEMA(torch.nn.Linear(2, 2), 0.99)
+    d = [ema.decay(s) for s in (0, 1, 10, 100, 10_000)]
+    assert d[0] == 0.0 and d == sorted(d) and d[-1] == 0.99
+
+
+def test_nominal_share_fixes_the_nominal_rows_of_every_batch(tmp_path):
+    from topovla_ms.learners.factory import make_config
+    from topovla_ms.train_vla import build_vla_data, check_data_section
+
+    root = write_dataset(tmp_path / "d", episodes=6, T=12)  # nominal, correction, continuation, ...
+    model_cfg = make_config("native_vla", dict(image_size=32, encoder_channels=[16, 32], dim=32, heads=2))
+    data = {"dirs": [str(root)], "nominal_share": 0.75, "draw_prompts": False, "stats_batches": 2}
+    check_data_section(data)
+    sampler, _, described = build_vla_data(model_cfg, data, batch_size=8, seed=0)
+    assert described["nominal_share"] == 0.75 and described["nominal_frames"] == 24
+    assert described["augment_frames"] == 48 and described["frames"] == 72
+    prompted = torch.zeros(8)
+    for _ in range(30):
+        b = sampler.sample()
+        assert b.batch_size[0] == 8
+        prompted += (b["waypoints_len"] > 0).float()
+    assert prompted[:6].sum() == 0 and prompted[6:].sum() > 0  # 6 nominal rows first, then Algorithm 1's
+    with pytest.raises(ValueError, match="nominal_share"):
+        check_data_section({"nominal_share": 1.5})
