@@ -7,7 +7,7 @@
 Trains `pi_base` (the native VLA on D_nominal only) with the given preset, keeping a checkpoint at every
 ``--eval-steps`` step, then evaluates each of them closed loop on ``--trials`` nominal starts (validation
 seeds ``--seed``..., no mismatch) with `topovla_ms.evaluate`. ``--raw`` also evaluates the raw (non-EMA)
-weights stored beside each EMA checkpoint: the EMA ablation at no extra training cost. Everything is
+weights stored beside the final EMA checkpoint: the EMA ablation at no extra training cost. Everything is
 resumable (training from its last checkpoint, evaluation trial by trial); ``--phase train`` and
 ``--phase eval --wait`` run the two halves side by side on two cores, the evaluator picking up each
 checkpoint as it appears. Writes ``curve.json`` (step, training seconds, successes, Wilson interval per
@@ -106,6 +106,8 @@ def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
                 print(f"[curve] no checkpoint at step {step}; skipped", file=sys.stderr)
                 continue
             for variant in variants:
+                if variant == "raw" and step != max(args.eval_steps):
+                    continue  # the EMA ablation: at the final step only
                 try:
                     path = ckpt if variant == "ema" else raw_checkpoint(ckpt)
                 except ValueError:  # trained without EMA: the checkpoint's weights are the raw ones
@@ -185,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=100_000, help="first evaluation seed (validation block)")
     p.add_argument("--image-size", type=int, default=128, help="scene camera resolution (as collected)")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--raw", action="store_true", help="also evaluate the raw (non-EMA) weights")
+    p.add_argument("--raw", action="store_true", help="also evaluate the final raw (non-EMA) weights")
     p.add_argument("--phase", choices=["all", "train", "eval"], default="all")
     p.add_argument("--wait", action="store_true", help="eval phase: wait for checkpoints that are not there yet")
     args = p.parse_args(argv)
