@@ -223,7 +223,7 @@ def test_box_pickup_configurations_through_the_pipeline_stage(tmp_path):
     from topovla_ms.pipeline import _stage_eval_vlm
 
     _tiny_vlm_checkpoint(tmp_path / "vlm", [TopoBoxPickupEnv.instruction])
-    seed = 1_000_000  # draws 0.41, 0.34, 0.40, 0.64 -> mismatched, mismatched, mismatched, nominal at 0.5
+    seed = 500_000  # the val split's first; draws 0.60, 0.31, 0.59, 0.69 -> nominal, mismatched, nominal, nominal
     expect = [bool(np.random.default_rng(seed + i).random() < 0.5) for i in range(4)]
     assert True in expect and False in expect
     # mismatch_prob: the task's default, 0.5; a few small drive steps keep the start's signature

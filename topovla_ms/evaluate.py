@@ -5,13 +5,18 @@ the prompt, let the VLA produce a chunk of `H_a` actions, execute all of them, r
 step limit or as soon as the task succeeds. Methods:
 
 - `base`:    the VLA fine-tuned on D_nominal, raw observations.
-- `peek`:    PEEK's VLM predicts a path and masking points; the masked, path-drawn image goes to its VLA.
+- `peek`:    PEEK's VLM predicts a path and masking points; the masked, path-drawn image goes to its VLA
+             (both trained on D_nominal). `peek-train`: the same with both trained on D_train.
 - `ours`:    our VLM's h^v and waypoints drawn as arrows; the VLA fine-tuned on D_train.
+- `ours-noprompt`: ours' VLA on raw images, no VLM (separates the prompts' effect from the extra data's).
 - `ours-gt`: as `ours` with the simulator's h^v and planner/oracle waypoints (`gt_prompts.py`), an upper
              bound on the VLM.
 - `oracle`:  the privileged scripted expert (an upper bound on the whole stack).
 
-Trials are seeded (`seed + i`) and identical across methods. On `physx_cuda` the envs of a method run as one
+Trials are seeded (`seed + i`, from the split's block in `topovla_ms.splits`: `split: val` while tuning,
+`test` for reported runs) and identical across methods. Every policy update is logged per trial
+(`TrialResult.updates`: step, true h^v, predicted h^v, prompt kind drawn, waypoint error in pixels against
+the reference prompt where one exists; see docs/evaluation.md). On `physx_cuda` the envs of a method run as one
 batch; on the CPU, trials go to `spawn`ed worker processes (one torch thread each) that keep their env and
 models between trials. Every finished batch of trials is appended to `trials.jsonl`, so a crashed run
 re-run into the same folder only evaluates the missing trials.
@@ -35,7 +40,9 @@ import torch
 
 from topovla_ms.report import TrialResult, write_report
 
-METHODS = ("base", "peek", "ours", "ours-gt", "oracle")
+METHODS = ("base", "peek", "peek-train", "ours", "ours-noprompt", "ours-gt", "oracle")
+PEEK_METHODS = ("peek", "peek-train")
+VLM_METHODS = ("ours", *PEEK_METHODS)
 _TRIALS_FILE = "trials.jsonl"
 _KEY_FILE = "trials_key.json"
 # EvalConfig fields that do not change a trial's outcome (left out of the trial log's key)
@@ -55,7 +62,7 @@ class MethodSpec:
             raise ValueError(f"unknown method {self.name!r}; choose from {METHODS}")
         if self.name != "oracle" and not self.vla:
             raise ValueError(f"method {self.name!r} needs a VLA checkpoint")
-        if self.name in ("ours", "peek") and not self.vlm:
+        if self.name in VLM_METHODS and not self.vlm:
             raise ValueError(f"method {self.name!r} needs a VLM checkpoint")
         if self.vla is not None:
             self.vla = str(self.vla)
@@ -68,7 +75,7 @@ class MethodSpec:
         from topovla_ms.learners.factory import spec as policy_spec
 
         for kind, path in (("vla", self.vla if self.name != "oracle" else None),
-                           ("vlm", self.vlm if self.name in ("ours", "peek") else None)):
+                           ("vlm", self.vlm if self.name in VLM_METHODS else None)):
             if path is None:
                 continue
             if not Path(path).exists():
@@ -85,7 +92,8 @@ class EvalConfig:
 
     task: str = "box_pickup"
     trials: int = 10
-    seed: int = 100_000  # evaluation seeds start here, far from collection seeds
+    split: str = "val"  # "val" (tuning) or "test" (reported runs); seed blocks in topovla_ms.splits
+    seed: int | None = None  # first trial seed; None: the split's first (val 100,000, test 2,000,000)
     mismatch_prob: float = 0.5  # share of starts with h^v_0 != h* (Box Pickup)
     max_steps: int | None = None  # env steps per trial; None: the env's own limit
     sim_backend: str = "physx_cpu"
@@ -114,6 +122,11 @@ class EvalConfig:
             raise ValueError(f"mismatch_prob must be in [0, 1], got {self.mismatch_prob}")
         if self.num_envs > 1 and self.sim_backend != "physx_cuda":
             raise ValueError("num_envs > 1 needs sim_backend='physx_cuda'; on the CPU use workers > 1")
+        from topovla_ms import splits
+
+        if self.seed is None:
+            self.seed = splits.first_seed("evaluate", self.split)
+        splits.check_seeds("evaluate", self.split, int(self.seed), self.trials)
 
     def key(self) -> dict:
         """The fields that determine trial outcomes: a trial log is only reused under the same key."""
@@ -156,7 +169,8 @@ def episode_horizon(env: Any, max_steps: int | None = None) -> int:
 
 
 class _Prompter:
-    """Turns an observation into the image the method's VLA sees, and counts the VLM's h^v hits."""
+    """Turns an observation into the image the method's VLA sees, counts the VLM's h^v hits and logs every
+    policy update (`updates[i]`: one dict per update of env `i`, see `UPDATE_FIELDS`)."""
 
     def __init__(self, spec: MethodSpec, env: Any, gt_config: dict | None = None):
         from topovla_ms import prompts
@@ -164,7 +178,7 @@ class _Prompter:
         self.spec = spec
         self.prompts = prompts
         self.vlm = None
-        if spec.name in ("ours", "peek"):
+        if spec.name in VLM_METHODS:
             from topovla_ms.learners.factory import load_policy
 
             self.vlm = load_policy(spec.vlm, kind="vlm")
@@ -177,37 +191,53 @@ class _Prompter:
         self.calls = torch.zeros(n, dtype=torch.long)  # per env: h^v predictions with a well-defined label
         self.hits = torch.zeros(n, dtype=torch.long)
         self.kind_counts = torch.zeros(n, 3, dtype=torch.long)  # per env: updates shown none/correction/continuation
+        self.updates: list[list[dict]] = [[] for _ in range(n)]
+        self.step = 0  # env step of the current update (set by `rollout`)
 
     def reset(self, env: Any, seeds: Sequence[int]) -> None:
         self.calls.zero_()
         self.hits.zero_()
         self.kind_counts.zero_()
+        self.updates = [[] for _ in range(len(self.updates))]
         if self.gt is not None:
             self.gt.reset(env, int(seeds[0]))
 
     def __call__(self, env: Any, rgb: torch.Tensor, instruction: Sequence[str], info: dict) -> torch.Tensor:
         P = self.prompts
         u = env.unwrapped
-        if self.spec.name == "base":
-            return rgb
-        h_star = torch.full((rgb.shape[0],), int(u.h_star), dtype=torch.long)
-        if self.spec.name == "peek":
+        n = rgb.shape[0]
+        hv, valid = info["hv"].long().cpu().reshape(-1), info["hv_valid"].bool().cpu().reshape(-1)
+        h_star = torch.full((n,), int(u.h_star), dtype=torch.long)
+        hv_hat: torch.Tensor | None = None
+        waypoints: Sequence[torch.Tensor] | None = None
+        kinds = torch.zeros(n, dtype=torch.long)
+        if self.spec.name in ("base", "ours-noprompt"):
+            shown = rgb
+        elif self.spec.name in PEEK_METHODS:
             paths, mask_points = self.vlm.predict_peek(rgb, instruction)
-            return torch.stack([torch.as_tensor(P.draw_peek(rgb[i], paths[i], mask_points[i]))
-                                for i in range(rgb.shape[0])])
-        if self.spec.name == "ours":
-            hv_hat = self.vlm.predict_hv(rgb, instruction).long().cpu()
-            hv, valid = info["hv"].long().cpu(), info["hv_valid"].bool().cpu()
-            self.calls += valid.long()  # ill-defined labels (loop touching the obstacle) are not scored
-            self.hits += (valid & (hv_hat == hv)).long()
-            waypoints = self.vlm.predict_waypoints(rgb, instruction, hv_hat, h_star)
-            kinds = P.prompt_kind_for(hv_hat, h_star)
-        else:  # ours-gt
-            waypoints, kinds = self.gt(env, info)
-        lengths = torch.tensor([len(w) for w in waypoints], dtype=torch.long)
-        kinds = torch.where(lengths > 0, kinds.long(), int(P.PromptKind.NONE))
-        self.kind_counts[torch.arange(len(kinds)), kinds] += 1
-        return _draw_batch(P, rgb, waypoints, kinds)
+            shown = torch.stack([torch.as_tensor(P.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)])
+        else:
+            if self.spec.name == "ours":
+                hv_hat = self.vlm.predict_hv(rgb, instruction).long().cpu().reshape(-1)
+                self.calls += valid.long()  # ill-defined labels (loop touching the obstacle) are not scored
+                self.hits += (valid & (hv_hat == hv)).long()
+                waypoints = self.vlm.predict_waypoints(rgb, instruction, hv_hat, h_star)
+                kinds = P.prompt_kind_for(hv_hat, h_star)
+            else:  # ours-gt
+                waypoints, kinds = self.gt(env, info)
+            lengths = torch.tensor([len(w) for w in waypoints], dtype=torch.long)
+            kinds = torch.where(lengths > 0, kinds.long(), int(P.PromptKind.NONE))
+            self.kind_counts[torch.arange(len(kinds)), kinds] += 1
+            shown = _draw_batch(P, rgb, waypoints, kinds)
+        errors = (_reference_errors(env, hv, h_star, waypoints, rgb.shape[1:3])
+                  if self.spec.name == "ours" else [None] * n)
+        for i in range(n):
+            self.updates[i].append({
+                "step": int(self.step), "hv": int(hv[i]), "hv_valid": bool(valid[i]),
+                "hv_pred": None if hv_hat is None else int(hv_hat[i]),
+                "kind": None if self.spec.name in ("base", "ours-noprompt", *PEEK_METHODS) else int(kinds[i]),
+                "waypoint_error_px": None if errors[i] is None else round(float(errors[i]), 2)})
+        return shown
 
     def stats(self, i: int) -> dict:
         """What env `i` was shown in the last rollout (analysis: did the prompts fire when they should?)."""
@@ -215,6 +245,38 @@ class _Prompter:
         if self.gt is not None:
             d.update(plans=self.gt.plans, plan_failures=self.gt.plan_failures)
         return d
+
+
+def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoints: Sequence[torch.Tensor],
+                      image_hw: tuple[int, int]) -> list[float | None]:
+    """Per env, the waypoint error (pixels, `vlm_eval.polyline_error_px`) of the drawn prompt against the
+    reference prompt, where one exists: where the simulator's h^v != h* (a correction is due), the arrow from
+    the active TCP to the subgoal a scripted oracle would pursue from this state (what `ours-gt` falls back
+    to). Read-only: the oracle is reset at the current state, the simulator is not stepped. None elsewhere or
+    where the drawn prompt is empty."""
+    from topovla_ms.augment import TASK_DEFAULTS
+    from topovla_ms.planning.oracle import make_oracle
+    from topovla_ms.prompts import Camera, continuation_waypoints
+    from topovla_ms.tasks import task_name_of
+    from topovla_ms.vlm_eval import polyline_error_px
+
+    out: list[float | None] = [None] * len(waypoints)
+    due = [i for i in range(len(waypoints)) if int(hv[i]) != int(h_star[i]) and len(waypoints[i])]
+    if not due:
+        return out
+    u = env.unwrapped
+    arm = TASK_DEFAULTS[task_name_of(env)]["active_arm"]
+    tracker = make_oracle(env)
+    tracker.reset(env)
+    goal = tracker.next_subgoal_targets(env)[:, arm, :3].cpu().double()
+    tcp = u.ee_poses()[:, arm, :3].cpu().double()
+    params = u.scene_camera_params()
+    for i in due:
+        cam = Camera.from_params({k: v[i].cpu() for k, v in params.items()}, tuple(image_hw))
+        ref = continuation_waypoints(tcp[i], goal[i], cam)
+        if ref.shape[0]:
+            out[i] = polyline_error_px(torch.as_tensor(waypoints[i]).reshape(-1, 2).float(), ref.float(), tuple(image_hw))
+    return out
 
 
 def _draw_batch(P: Any, rgb: torch.Tensor, waypoints: Sequence[torch.Tensor], kinds: torch.Tensor) -> torch.Tensor:
@@ -245,7 +307,7 @@ def load_method(spec: MethodSpec, env: Any, gt_config: dict | None = None) -> _M
     from topovla_ms.learners.factory import load_policy
 
     vla = load_policy(spec.vla, kind="vla")
-    prompter = _Prompter(spec, env, gt_config) if spec.name != "base" else None
+    prompter = _Prompter(spec, env, gt_config)  # base and ours-noprompt too: it logs every update
     return _Method(spec, vla=vla, prompter=prompter)
 
 
@@ -313,6 +375,8 @@ def rollout(env: Any, method: _Method, seeds: Sequence[int], *, max_steps: int |
             t0 = time.perf_counter()
             rgb = u.render_scene_rgb().cpu()
             t1 = time.perf_counter()
+            if method.prompter is not None:
+                method.prompter.step = t
             shown = method.prompter(env, rgb, instruction, info) if method.prompter is not None else rgb
             t2 = time.perf_counter()
             obs = PolicyObservation(rgb=shown, state=u.robot_state().float().cpu(), instruction=instruction)
@@ -348,7 +412,8 @@ def rollout(env: Any, method: _Method, seeds: Sequence[int], *, max_steps: int |
         method=method.spec.name, task=task, seed=int(seed), success=bool(success[i]),
         mismatched_start=bool(hv0[i] != h_star), reached_h_star=bool(reached[i]), length=int(length[i]),
         hv_predictions=int(p.calls[i]) if p is not None else 0,
-        hv_correct_predictions=int(p.hits[i]) if p is not None else 0) for i, seed in enumerate(seeds)]
+        hv_correct_predictions=int(p.hits[i]) if p is not None else 0,
+        updates=list(p.updates[i]) if p is not None else []) for i, seed in enumerate(seeds)]
     tm.total_s = time.perf_counter() - t_start
     return results, frames, tm
 
@@ -402,7 +467,9 @@ class _Runner:
         method = self.methods[key]
         batch = list(seeds)
         if len(batch) < cfg.num_envs:  # pad the last batch with extra seeds; their results are dropped
-            batch += [batch[-1] + 1_000_000 + j for j in range(cfg.num_envs - len(batch))]
+            from topovla_ms.splits import PAD_OFFSET
+
+            batch += [batch[-1] + PAD_OFFSET + j for j in range(cfg.num_envs - len(batch))]
         want = [s in set(video_seeds) for s in batch]
         n_video = max((i + 1 for i, w in enumerate(want) if w), default=0)
         results, frames, tm = rollout(self.env, method, batch, max_steps=cfg.max_steps, video_envs=n_video)
@@ -414,7 +481,7 @@ class _Runner:
                 r.video = str(write_video(frames[i], Path(video_dir) / f"{spec.name}_seed{r.seed}.mp4", fps=fps))
             row = asdict(r)
             row["timing"] = {k: (round(v / len(batch), 4) if isinstance(v, float) else v) for k, v in asdict(tm).items()}
-            if method.prompter is not None and method.spec.name != "peek":
+            if method.prompter is not None and method.spec.name in ("ours", "ours-gt"):
                 row["prompts"] = method.prompter.stats(i)
             rows.append(row)
         return rows
@@ -551,7 +618,11 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
     rows = sorted({(r["method"], r["seed"]): r for r in finished if (r["method"], r["seed"]) in wanted}.values(),
                   key=lambda r: (names.index(r["method"]), r["seed"]))
     trials = [TrialResult(**{k: v for k, v in r.items() if k not in ("timing", "prompts")}) for r in rows]
-    paths = write_report(trials, out)
+    from topovla_ms import splits
+
+    meta = splits.describe("evaluate", cfg.split, int(cfg.seed), cfg.trials)
+    meta.update(task=cfg.task, mismatch_prob=cfg.mismatch_prob, methods=names)
+    paths = write_report(trials, out, meta=meta)
     timing = {}
     for name in names:
         ts = [r["timing"] for r in rows if r["method"] == name and "timing" in r]
@@ -572,7 +643,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", action="append", required=True,
                    help="NAME[:VLA_CKPT[:VLM_CKPT]], repeatable, e.g. ours:runs/q/vla:runs/q/vlm or oracle")
     p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--seed", type=int, default=100_000)
+    p.add_argument("--split", choices=("val", "test"), default="val",
+                   help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)")
+    p.add_argument("--seed", type=int, default=None, help="first trial seed (default: the split's first)")
     p.add_argument("--mismatch-prob", type=float, default=0.5)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--num-envs", type=int, default=1)
@@ -593,7 +666,8 @@ def parse_method(text: str) -> MethodSpec:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = EvalConfig(task=args.task, trials=args.trials, seed=args.seed, mismatch_prob=args.mismatch_prob,
+    cfg = EvalConfig(task=args.task, trials=args.trials, split=args.split, seed=args.seed,
+                     mismatch_prob=args.mismatch_prob,
                      workers=args.workers, num_envs=args.num_envs, sim_backend=args.sim_backend,
                      image_size=args.image_size, max_steps=args.max_steps, videos=args.videos,
                      domain_randomization=args.domain_randomization)

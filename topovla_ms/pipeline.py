@@ -25,7 +25,7 @@ from topovla_ms.stages import Stage, StageOutcome, run_stages
 
 DEFAULT_CONFIG = "configs/quickstart.yaml"
 STAGE_NAMES = ("collect", "train_base", "augment", "train_vlm", "eval_vlm", "train_vla", "train_peek_vlm",
-               "train_peek_vla", "evaluate")
+               "train_peek_vla", "train_peek_vlm_dtrain", "train_peek_vla_dtrain", "evaluate")
 TOP_LEVEL_KEYS = {"out_dir", "task", "seed", "jobs", *STAGE_NAMES}
 
 
@@ -184,20 +184,9 @@ def _stage_train_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> di
 def _stage_eval_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
     """Table II: the trained VLM's h^v accuracy on unseen configurations sampled into `out/configs` (plus any
     `data` folders, e.g. held-out prompted episodes, for waypoint error); see `topovla_ms.vlm_eval`."""
-    from topovla_ms.vlm_eval import EVAL_VLM_KEYS, default_mismatch_prob, evaluate_vlm, sample_configurations
+    from topovla_ms.vlm_eval import run_eval_vlm_section
 
-    s = dict(section)
-    unknown = set(s) - EVAL_VLM_KEYS
-    if unknown or "task" not in s:
-        raise ValueError(f"eval_vlm: needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
-    task = s.pop("task")
-    data, batch_size = [Path(d) for d in s.pop("data", [])], int(s.pop("batch_size", 32))
-    n = int(s.pop("configurations", 100))
-    s.setdefault("mismatch_prob", default_mismatch_prob(task))
-    configs = sample_configurations(task, n, out=out / "configs", **s)
-    res = evaluate_vlm(inputs["train_vlm"], [configs, *data], out=out, batch_size=batch_size)
-    return {"hv_accuracy": res["hv"]["accuracy"], "hv_ci95": res["hv"]["ci95"], "frames": res["frames"],
-            "report": str(out / "vlm_eval.md")}
+    return run_eval_vlm_section(section, inputs["train_vlm"], out, policy=inputs.get("train_base"))
 
 
 def _stage_train_vla(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -227,6 +216,10 @@ def _stage_evaluate(section: dict, inputs: Mapping[str, Path], out: Path) -> dic
             specs.append(MethodSpec("base", vla=ckpt["train_base"]))
         elif name == "ours":
             specs.append(MethodSpec("ours", vla=ckpt["train_vla"], vlm=ckpt["train_vlm"]))
+        elif name == "ours-noprompt":
+            specs.append(MethodSpec("ours-noprompt", vla=ckpt["train_vla"]))
+        elif name == "peek-train":
+            specs.append(MethodSpec("peek-train", vla=ckpt["train_peek_vla_dtrain"], vlm=ckpt["train_peek_vlm_dtrain"]))
         elif name == "ours-gt":
             specs.append(MethodSpec("ours-gt", vla=ckpt["train_vla"]))
         elif name == "peek":
@@ -241,6 +234,14 @@ def _stage_evaluate(section: dict, inputs: Mapping[str, Path], out: Path) -> dic
     return {"report": str(paths["markdown"]), "results": str(paths["json"])}
 
 
+def _stage_train_peek_vlm_dtrain(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
+    return _train("vlm", section, _training_sets(inputs), out)
+
+
+def _stage_train_peek_vla_dtrain(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
+    return _train("vla", section, _training_sets(inputs), out)
+
+
 # How each training stage reads its data: pi_base sees raw nominal frames, our VLA sees our prompts drawn,
 # PEEK's VLA sees PEEK's masked + path-drawn frames, PEEK's VLM learns PEEK's paths and masking points.
 _DATA_MODES: dict[str, dict[str, Any]] = {
@@ -248,6 +249,8 @@ _DATA_MODES: dict[str, dict[str, Any]] = {
     "train_vla": {"draw_prompts": True},
     "train_peek_vla": {"draw_prompts": True, "prompts": "peek"},
     "train_peek_vlm": {"targets": "peek"},
+    "train_peek_vla_dtrain": {"draw_prompts": True, "prompts": "peek"},
+    "train_peek_vlm_dtrain": {"targets": "peek"},
 }
 
 _FNS = {
@@ -259,12 +262,16 @@ _FNS = {
     "train_vla": (_stage_train_vla, ("collect", "augment")),
     "train_peek_vlm": (_stage_train_peek_vlm, ("collect",)),
     "train_peek_vla": (_stage_train_peek_vla, ("collect",)),
+    # PEEK on D_train (method `peek-train`): the paper does not say which data PEEK was trained on
+    "train_peek_vlm_dtrain": (_stage_train_peek_vlm_dtrain, ("collect", "augment")),
+    "train_peek_vla_dtrain": (_stage_train_peek_vla_dtrain, ("collect", "augment")),
 }
 
 
 def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
     """The stages present in `cfg`, in pipeline order, each with its resolved section."""
-    common = {"task": cfg["task"], "seed": cfg["seed"]}
+    from topovla_ms.splits import apply_pipeline_seed
+
     stages: list[Stage] = []
     present = [s for s in STAGE_NAMES if cfg.get(s) is not None]
     for name in present:
@@ -272,7 +279,9 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
         if name in _DATA_MODES:  # what the stage reads is part of its (hashed) section, not hidden in code
             section.setdefault("data", {}).update(_DATA_MODES[name])
         if name == "collect":
-            section = {**common, **section}
+            section = {"task": cfg["task"], **section}
+        # pipeline seed k: other demonstrations, Algorithm 1 draws and initialisations; same evaluation seeds
+        section = apply_pipeline_seed(name, section, cfg["seed"])
         if name in ("augment", "eval_vlm"):
             section = {"task": cfg["task"], **section}
         if name == "train_vlm" and section.get("hv_configurations"):
@@ -281,7 +290,8 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
             section = {"task": cfg["task"], **section}
             methods = section.get("methods", ["base", "peek", "ours"])
             deps = {"base": ["train_base"], "ours": ["train_vla", "train_vlm"], "ours-gt": ["train_vla"],
-                    "peek": ["train_peek_vla", "train_peek_vlm"], "oracle": []}
+                    "ours-noprompt": ["train_vla"], "peek": ["train_peek_vla", "train_peek_vlm"],
+                    "peek-train": ["train_peek_vla_dtrain", "train_peek_vlm_dtrain"], "oracle": []}
             need = sorted({d for m in methods for d in deps.get(m, [])}, key=STAGE_NAMES.index)
             missing = [d for d in need if d not in present]
             if missing:
@@ -289,6 +299,8 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
             stages.append(Stage(name, _stage_evaluate, section, deps=need))
             continue
         fn, deps = _FNS[name]
+        if name == "eval_vlm" and "rollout" in (section.get("sets") or {}):
+            deps = ("train_base", *deps)  # frames from pi_base's closed-loop rollouts
         missing = [d for d in deps if d not in present]
         if missing:
             raise ValueError(f"stage {name!r} needs {missing}, absent from the config")

@@ -14,8 +14,10 @@ from typing import Iterable, Sequence
 
 METHOD_LABELS = {
     "base": "Base policy",
-    "peek": "PEEK",
+    "peek": "PEEK (D_nominal)",
+    "peek-train": "PEEK (D_train)",
     "ours": "Ours",
+    "ours-noprompt": "Ours' VLA, no prompts",
     "ours-gt": "Ours (GT h^v + waypoints)",
     "oracle": "Oracle",
 }
@@ -49,6 +51,30 @@ class TrialResult:
     hv_predictions: int = 0  # VLM h^v calls made
     hv_correct_predictions: int = 0  # of those, equal to the simulator's h^v
     video: str | None = None
+    # one dict per policy update: step, hv (simulator), hv_valid, hv_pred (None: no h^v call), kind (prompt
+    # kind drawn, None: the method draws none of ours), waypoint_error_px (None: no reference / no prompt)
+    updates: list = field(default_factory=list)
+
+
+# trials.csv columns holding the per-update log, space-separated per update ("-" where not applicable)
+UPDATE_COLUMNS = {"update_steps": "step", "hv_true": "hv", "hv_valid": "hv_valid", "hv_pred": "hv_pred",
+                  "prompt_kind": "kind", "waypoint_error_px": "waypoint_error_px"}
+
+
+def _seq(updates: Sequence[dict], key: str) -> str:
+    def f(v):
+        if v is None:
+            return "-"
+        if isinstance(v, bool):
+            return str(int(v))
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    return " ".join(f(u.get(key)) for u in updates)
+
+
+def parse_seq(text: str) -> list[float | None]:
+    """A trials.csv per-update column back to values (None for '-')."""
+    return [None if v == "-" else float(v) for v in (text or "").split()]
 
 
 @dataclass
@@ -103,6 +129,117 @@ def summarize(trials: Sequence[TrialResult]) -> list[MethodSummary]:
     return out
 
 
+def _wrong(u: dict) -> bool:
+    return u.get("hv_pred") is not None and bool(u.get("hv_valid", True)) and u["hv_pred"] != u["hv"]
+
+
+def update_analysis(trials: Sequence[TrialResult], h_star: int | None = None) -> dict:
+    """From the per-update logs, per method with h^v calls: does the VLM's accuracy track success, and does
+    the loop recover after a wrong h^v call?
+
+    - `accuracy_vs_success`: per-trial h^v accuracy, mean over successful vs failed trials, and success over
+      trials whose every call was right vs trials with at least one wrong call (Wilson CIs).
+    - `recovery`: wrong calls (valid label, prediction != simulator's h^v) split into misses (true h^v != h*,
+      predicted h*: no correction drawn when one was due) and false alarms (true h^v == h*, predicted != h*);
+      `next_call_right`: share of wrong calls whose next update's call is right; `trials_with_wrong_call`
+      and their task success; `mismatched_wrong_then_h_star`: of mismatched starts with a wrong call, how
+      many still reached h*.
+    - `waypoint_error_px`: mean / median over the updates with a reference prompt.
+    `h_star`: the task's h* (default: the most frequent true h^v at the first update of nominal starts, else 0).
+    """
+    out: dict = {}
+    by_method: dict[str, list[TrialResult]] = {}
+    for t in trials:
+        by_method.setdefault(t.method, []).append(t)
+    for method, ts in by_method.items():
+        called = [t for t in ts if any(u.get("hv_pred") is not None for u in t.updates)]
+        if not called:
+            continue
+        hs = h_star
+        if hs is None:
+            firsts = [t.updates[0]["hv"] for t in ts if t.updates and not t.mismatched_start]
+            hs = max(set(firsts), key=firsts.count) if firsts else 0
+        acc = []
+        for t in called:
+            scored = [u for u in t.updates if u.get("hv_pred") is not None and u.get("hv_valid", True)]
+            acc.append(sum(u["hv_pred"] == u["hv"] for u in scored) / len(scored) if scored else float("nan"))
+        succ = [a for a, t in zip(acc, called) if t.success and a == a]
+        fail = [a for a, t in zip(acc, called) if not t.success and a == a]
+        clean = [t for t, a in zip(called, acc) if a == 1.0]
+        wrong_trials = [t for t in called if any(_wrong(u) for u in t.updates)]
+        misses = alarms = next_right = with_next = 0
+        for t in called:
+            for j, u in enumerate(t.updates):
+                if not _wrong(u):
+                    continue
+                if u["hv"] != hs:
+                    misses += 1
+                else:
+                    alarms += 1
+                if j + 1 < len(t.updates) and t.updates[j + 1].get("hv_pred") is not None:
+                    with_next += 1
+                    nxt = t.updates[j + 1]
+                    next_right += int(nxt["hv_pred"] == nxt["hv"])
+        mm_wrong = [t for t in wrong_trials if t.mismatched_start]
+        errs = [u["waypoint_error_px"] for t in ts for u in t.updates if u.get("waypoint_error_px") is not None]
+        errs.sort()
+        out[method] = {
+            "h_star": hs,
+            "accuracy_vs_success": {
+                "mean_accuracy_successful": sum(succ) / len(succ) if succ else float("nan"),
+                "mean_accuracy_failed": sum(fail) / len(fail) if fail else float("nan"),
+                "successful_trials": len(succ), "failed_trials": len(fail),
+                "success_all_calls_right": _rate(sum(t.success for t in clean), len(clean)),
+                "success_some_call_wrong": _rate(sum(t.success for t in wrong_trials), len(wrong_trials)),
+            },
+            "recovery": {
+                "wrong_calls": misses + alarms, "misses": misses, "false_alarms": alarms,
+                "next_call_right": _rate(next_right, with_next),
+                "trials_with_wrong_call": len(wrong_trials),
+                "mismatched_wrong_then_h_star": _rate(sum(t.reached_h_star for t in mm_wrong), len(mm_wrong)),
+            },
+            "waypoint_error_px": {"n": len(errs), "mean": sum(errs) / len(errs) if errs else None,
+                                  "median": errs[len(errs) // 2] if errs else None},
+        }
+    return out
+
+
+def _rate(k: int, n: int) -> dict:
+    return {"k": int(k), "n": int(n), "rate": k / n if n else float("nan"), "ci95": list(wilson_interval(k, n))}
+
+
+def _r(r: dict) -> str:
+    return "-" if not r["n"] else f"{100 * r['rate']:.0f} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}] ({r['k']}/{r['n']})"
+
+
+def analysis_markdown(analysis: dict) -> str:
+    """The two questions the per-update logs answer, one row per method with h^v calls."""
+    if not analysis:
+        return ""
+    f = lambda x: "-" if x is None or x != x else f"{100 * x:.0f}"
+    lines = ["", "**Does the VLM's h^v accuracy track success?** (per-trial accuracy over its valid calls)", "",
+             "| Method | mean accuracy, successful trials | mean accuracy, failed trials | success, all calls right "
+             "| success, some call wrong |", "|---|---|---|---|---|"]
+    for m, a in analysis.items():
+        v = a["accuracy_vs_success"]
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | {f(v['mean_accuracy_successful'])} ({v['successful_trials']}) | "
+                     f"{f(v['mean_accuracy_failed'])} ({v['failed_trials']}) | {_r(v['success_all_calls_right'])} | "
+                     f"{_r(v['success_some_call_wrong'])} |")
+    lines += ["", "**Does the loop recover after a wrong h^v call?**", "",
+              "| Method | wrong calls (misses / false alarms) | next call right | trials with a wrong call "
+              "| mismatched starts with a wrong call that reached h* | waypoint error px (mean / median, n) |",
+              "|---|---|---|---|---|---|"]
+    for m, a in analysis.items():
+        r, w = a["recovery"], a["waypoint_error_px"]
+        wp = "-" if not w["n"] else f"{w['mean']:.1f} / {w['median']:.1f} ({w['n']})"
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | {r['wrong_calls']} ({r['misses']} / {r['false_alarms']}) | "
+                     f"{_r(r['next_call_right'])} | {r['trials_with_wrong_call']} | "
+                     f"{_r(r['mismatched_wrong_then_h_star'])} | {wp} |")
+    lines += ["", "A miss: h^v != h* but h* predicted (no correction drawn); a false alarm: h^v = h* but a "
+              "correction drawn. Waypoint error: against the oracle's next-subgoal arrow where a correction was due."]
+    return "\n".join(lines) + "\n"
+
+
 def _pct(x: float, ci: tuple[float, float] | None = None) -> str:
     if x != x:  # nan
         return "-"
@@ -111,21 +248,30 @@ def _pct(x: float, ci: tuple[float, float] | None = None) -> str:
     return f"{100 * x:.0f} [{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
 
 
-def markdown_tables(summaries: Sequence[MethodSummary]) -> str:
-    """The paper's Table I (task success), Table II (VLM h^v accuracy) and Table III layout (success and
-    h^v-correction success), with 95% Wilson intervals in brackets."""
-    lines = ["**Table I. Task success (%) in simulation, 95% CI**", "", "| Task | Method | Success | Trials |",
-             "|---|---|---|---|"]
+def split_line(meta: dict | None) -> str:
+    if not meta or "split" not in meta:
+        return ""
+    return f"Split: **{meta['split']}** (evaluation seeds {meta['first_seed']}..{meta['last_seed']})."
+
+
+def markdown_tables(summaries: Sequence[MethodSummary], meta: dict | None = None) -> str:
+    """The paper's Table I layout (task success), the VLM's closed-loop h^v accuracy, and task and
+    h^v-correction success on mismatched starts (a table of ours: the paper's Table III is its hardware
+    experiment), with 95% Wilson intervals in brackets. `meta` (the split record) is stated under Table I."""
+    lines = ["**Table I. Task success (%) in simulation, 95% CI**", ""]
+    if split_line(meta):
+        lines += [split_line(meta), ""]
+    lines += ["| Task | Method | Success | Trials |", "|---|---|---|---|"]
     for m in summaries:
         lines.append(f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
                      f"{_pct(m.success_rate, m.success_ci)} | {m.trials} |")
-    lines += ["", "**Table II. VLM h^v accuracy (%) over all calls in closed loop**", "",
+    lines += ["", "**Closed-loop VLM h^v accuracy (%) over all calls** (Table II proper: `topovla eval-vlm`)", "",
               "| Task | Method | h^v accuracy |", "|---|---|---|"]
     for m in summaries:
         if m.hv_accuracy == m.hv_accuracy:
             lines.append(f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
                          f"{_pct(m.hv_accuracy)} |")
-    lines += ["", "**Table III. Mismatched starts: task success and h^v-correction success (%), 95% CI**", "",
+    lines += ["", "**Mismatched starts: task success and h^v-correction success (%), 95% CI**", "",
               "| Task | Method | Success (mismatched) | h^v-correction success | Mismatched trials |",
               "|---|---|---|---|---|"]
     for m in summaries:
@@ -168,8 +314,9 @@ def bar_plot(summaries: Sequence[MethodSummary], path: str | Path) -> Path:
     return path
 
 
-def write_report(trials: Iterable[TrialResult], out_dir: str | Path) -> dict[str, Path]:
-    """Write results.json, trials.csv, report.md and success.png into `out_dir`."""
+def write_report(trials: Iterable[TrialResult], out_dir: str | Path, meta: dict | None = None) -> dict[str, Path]:
+    """Write results.json, trials.csv, report.md and success.png into `out_dir`. `meta` (the split record
+    of `topovla_ms.splits.describe`, plus anything else) goes into results.json and the report."""
     trials = list(trials)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -181,15 +328,20 @@ def write_report(trials: Iterable[TrialResult], out_dir: str | Path) -> dict[str
         "plot": out / "success.png",
     }
     tmp = paths["json"].with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"summaries": [asdict(s) for s in summaries],
+    analysis = update_analysis(trials)
+    meta = dict(meta or {})
+    tmp.write_text(json.dumps({**meta, "summaries": [asdict(s) for s in summaries], "analysis": analysis,
                                "trials": [asdict(t) for t in trials]}, indent=2))
     tmp.replace(paths["json"])
     with open(paths["csv"], "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(asdict(trials[0]).keys()) if trials else ["method"])
+        fields = [k for k in (asdict(trials[0]) if trials else {"method": 0}) if k != "updates"]
+        w = csv.DictWriter(f, fieldnames=["split", *fields, *UPDATE_COLUMNS])
         w.writeheader()
         for t in trials:
-            w.writerow(asdict(t))
-    paths["markdown"].write_text(markdown_tables(summaries))
+            row = {k: v for k, v in asdict(t).items() if k != "updates"}
+            row.update({col: _seq(t.updates, key) for col, key in UPDATE_COLUMNS.items()})
+            w.writerow({"split": meta.get("split", ""), **row})
+    paths["markdown"].write_text(markdown_tables(summaries, meta) + analysis_markdown(analysis))
     if summaries:
         bar_plot(summaries, paths["plot"])
     return paths

@@ -37,13 +37,29 @@ from typing import Any
 import numpy as np
 import torch
 
-HELDOUT_SEED = 1_000_000  # configuration i resets with HELDOUT_SEED + i (see the module docstring)
+# configuration i resets with seed + i; the default is the val split's first (topovla_ms.splits.EVAL_VLM)
+HELDOUT_SEED = 500_000
 DATASET_KIND = "vlm_configurations"  # manifest config "kind" of a sample_configurations folder
 GRIPPER_DIMS = (6, 13)  # flattened [left(7), right(7)] action: gripper commands are never noised
 PANDA_OPEN_WIDTH = 0.08  # m, both finger joints at their 0.04 limit
 # keys of the pipeline's `eval_vlm` section: sample_configurations' settings + what to evaluate
 EVAL_VLM_KEYS = {"task", "configurations", "seed", "image_size", "mismatch_prob", "oracle_steps", "action_noise",
-                 "random_steps", "random_scale", "domain_randomization", "env_kwargs", "data", "batch_size"}
+                 "random_steps", "random_scale", "domain_randomization", "env_kwargs", "data", "batch_size",
+                 "split", "sets"}
+# how each Table II set drives the env from a reset before the frame is taken (SampleConfig.mode)
+MODES = ("random", "subgoal", "near_switch", "policy")
+# the extra held-out sets of the `eval_vlm.sets` section: their sampler defaults (overridable per set)
+SET_DEFAULTS: dict[str, dict[str, Any]] = {
+    # states along clean-ish oracle rollouts, configuration i stopped inside subgoal i mod S (every subgoal)
+    "oracle": {"mode": "subgoal", "oracle_steps": 10, "action_noise": 0.05},
+    # what the VLM really sees: frames of pi_base's closed-loop rollouts, at a random step
+    "rollout": {"mode": "policy", "max_steps": 150},
+    # visual domain randomization (colours, textures, camera, lights) over the oracle set's states
+    "dr": {"mode": "subgoal", "oracle_steps": 10, "action_noise": 0.05, "domain_randomization": True},
+    # within +-near_steps env steps of where h^v changes on a mismatched-start oracle rollout: the arm just
+    # inside / just outside the gate (Box Pickup)
+    "near_post": {"mode": "near_switch", "near_steps": 4, "mismatch_prob": 1.0, "action_noise": 0.02},
+}
 
 
 # ------------------------------------------------------------------------------------------ sampling
@@ -68,8 +84,22 @@ class SampleConfig:
     domain_randomization: bool = False
     sim_backend: str = "physx_cpu"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    # how the state is reached (MODES): "random" (above: k oracle + r random steps), "subgoal" (the oracle until
+    # configuration i is inside subgoal i mod S, then k ~ U{0..oracle_steps} more), "near_switch" (a state
+    # within +-near_steps of the step where h^v changes along the oracle's rollout), "policy" (the VLA
+    # `policy` in closed loop for t ~ U{0..max_steps} steps)
+    mode: str = "random"
+    max_steps: int = 200  # step limit of the subgoal / near_switch / policy drives
+    near_steps: int = 4
+    policy: str | None = None  # VLA checkpoint for mode "policy"
 
     def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode == "policy" and not self.policy:
+            raise ValueError("mode 'policy' needs a VLA checkpoint (policy=...)")
+        if self.max_steps < 1 or self.near_steps < 0:
+            raise ValueError(f"max_steps >= 1 and near_steps >= 0 required, got {self.max_steps}, {self.near_steps}")
         if self.n < 1:
             raise ValueError(f"n must be >= 1 configuration, got {self.n}")
         if self.mismatch_prob is not None and not 0.0 <= float(self.mismatch_prob) <= 1.0:
@@ -82,7 +112,9 @@ class SampleConfig:
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"image_size must be (H, W) with positive entries, got {self.image_size}")
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
-        used = [(0, 20_000), (100_000, 200_000)]  # collection / augmentation (0+, 10,000+), evaluation (100,000+)
+        from topovla_ms import splits
+
+        used = [splits.COLLECT_BLOCK, splits.AUGMENT_BLOCK, *splits.EVALUATE.values()]
         if any(self.seed < hi and self.seed + self.n > lo for lo, hi in used):
             import warnings
 
@@ -130,6 +162,10 @@ def sample_configurations(
     random_scale: float = 0.5,
     domain_randomization: bool = False,
     env_kwargs: Mapping[str, Any] | None = None,
+    mode: str = "random",
+    max_steps: int = 200,
+    near_steps: int = 4,
+    policy: str | Path | None = None,
     progress: bool = False,
     env_factory: Callable[[SampleConfig], Any] = _make_env,
     oracle_factory: Callable[[Any], Any] = _make_oracle,
@@ -150,9 +186,13 @@ def sample_configurations(
     cfg = SampleConfig(task=task, n=int(n), seed=int(seed), image_size=tuple(image_size), mismatch_prob=mismatch_prob,
                        oracle_steps=int(oracle_steps), action_noise=float(action_noise), random_steps=int(random_steps),
                        random_scale=float(random_scale), domain_randomization=bool(domain_randomization),
-                       env_kwargs=dict(env_kwargs or {}))
+                       env_kwargs=dict(env_kwargs or {}), mode=str(mode), max_steps=int(max_steps),
+                       near_steps=int(near_steps), policy=str(policy) if policy else None)
     out = Path(out)
     key = {"kind": DATASET_KIND, **asdict(cfg)}
+    for k_, v in _MODE_DEFAULTS.items():  # folders written before the modes existed keep their key
+        if key[k_] == v:
+            key.pop(k_)
     writer = DatasetWriter(out, key, resume=True)  # a different config in `out` is a clear error
     todo = [i for i in range(cfg.n) if i not in writer.done_indices]
     if not todo:
@@ -164,6 +204,11 @@ def sample_configurations(
             raise ValueError(f"task {task!r} has no mismatched-start option; pass mismatch_prob=None (or 0) and "
                              "use oracle_steps/random_steps to reach its other signatures")
         oracle = oracle_factory(env)
+        vla = None
+        if cfg.mode == "policy":
+            from topovla_ms.learners.factory import load_policy
+
+            vla = load_policy(cfg.policy, kind="vla")
         for i in tqdm(todo, desc=f"configurations {task}", unit="cfg", disable=not progress, dynamic_ncols=True):
             t0 = time.perf_counter()
             s = cfg.seed + i
@@ -177,10 +222,16 @@ def sample_configurations(
             hv_reset = int(torch.as_tensor(info["hv"]).reshape(-1)[0])
             oracle.reset(env)
             k = int(rng.integers(0, cfg.oracle_steps + 1))
-            r = int(rng.integers(0, cfg.random_steps + 1))
+            r = int(rng.integers(0, cfg.random_steps + 1)) if cfg.mode == "random" else 0
             last = None
             done = False
-            for _ in range(k):
+            extra: dict[str, Any] = {}
+            if cfg.mode != "random":
+                info, done, extra = _drive(env, oracle, cfg, rng, i, info, s, options, vla)
+                last = extra.pop("last_action", None)
+                if cfg.mode != "subgoal":
+                    k = 0
+            for _ in range(0 if done else k):
                 a = flatten_action(oracle.act(env)).float().reshape(1, -1)
                 arm = [j for j in range(a.shape[1]) if j not in GRIPPER_DIMS]
                 a[:, arm] += torch.from_numpy(rng.normal(0.0, cfg.action_noise, (1, len(arm)))).float()
@@ -202,7 +253,7 @@ def sample_configurations(
                                   subgoal_names=list(getattr(oracle, "subgoal_names", [])))
             rec.start(info, seeds=[s], reset_kwargs={"options": options} if options else {},
                       episode_info=[{"configuration": i, "oracle_steps": k, "random_steps": r,
-                                            "mismatch": mismatch, "hv_at_reset": hv_reset}])
+                                            "mismatch": mismatch, "hv_at_reset": hv_reset, **extra}])
             action = oracle.act(env)
             _, reward, term, trunc, info = env.step(action)
             rec.step(action, info, term, trunc, reward=reward)
@@ -212,6 +263,87 @@ def sample_configurations(
     finally:
         env.close()
     return out
+
+
+_MODE_DEFAULTS = {"mode": "random", "max_steps": 200, "near_steps": 4, "policy": None}
+
+
+def _oracle_step(env: Any, oracle: Any, cfg: SampleConfig, rng: np.random.Generator) -> tuple[torch.Tensor, dict, bool]:
+    from topovla_ms.data.recorder import flatten_action
+
+    a = flatten_action(oracle.act(env)).float().reshape(1, -1)
+    arm = [j for j in range(a.shape[1]) if j not in GRIPPER_DIMS]
+    if cfg.action_noise > 0:
+        a[:, arm] += torch.from_numpy(rng.normal(0.0, cfg.action_noise, (1, len(arm)))).float()
+    a = a.clamp(-1, 1)
+    _, _, term, trunc, info = env.step(a)
+    return a, info, bool(torch.as_tensor(term).any() | torch.as_tensor(trunc).any())
+
+
+def _hv_of(info: Mapping) -> tuple[int, bool]:
+    return int(torch.as_tensor(info["hv"]).reshape(-1)[0]), bool(torch.as_tensor(info["hv_valid"]).reshape(-1)[0])
+
+
+def _drive(env: Any, oracle: Any, cfg: SampleConfig, rng: np.random.Generator, i: int, info: dict, seed: int,
+           options: dict, vla: Any) -> tuple[dict, bool, dict]:
+    """Drive the env from its reset to configuration `i`'s state by `cfg.mode`; returns (info, done, the
+    episode-info fields that say how: subgoal / target step / ...)."""
+    last = None
+    if cfg.mode == "subgoal":
+        names = list(getattr(oracle, "subgoal_names", [])) or ["done"]
+        want = i % len(names)  # configuration i stops inside subgoal i mod S: every subgoal is covered
+        steps = 0
+        while int(oracle.subgoal_index.reshape(-1)[0]) < want and steps < cfg.max_steps:
+            last, info, done = _oracle_step(env, oracle, cfg, rng)
+            steps += 1
+            if done:
+                return info, True, {"subgoal": names[want], "drive_steps": steps, "last_action": last}
+        reached = int(oracle.subgoal_index.reshape(-1)[0])
+        return info, False, {"subgoal": names[min(reached, len(names) - 1)], "drive_steps": steps, "last_action": last}
+    if cfg.mode == "near_switch":
+        # pass 1: the oracle's rollout until h^v first changes; pass 2: replay its actions to the chosen step
+        hv0, _ = _hv_of(info)
+        actions, switch = [], None
+        for t in range(cfg.max_steps):
+            a, info, done = _oracle_step(env, oracle, cfg, rng)
+            actions.append(a)
+            hv, valid = _hv_of(info)
+            if valid and hv != hv0:
+                switch = t + 1
+                break
+            if done:
+                break
+        if switch is None:  # no change (a nominal start): the last state, labelled as it is
+            return info, False, {"switch_step": None, "drive_steps": len(actions), "last_action": actions[-1] if actions else None}
+        target = int(np.clip(switch + rng.integers(-cfg.near_steps, cfg.near_steps + 1), 0, len(actions)))
+        _, info = env.reset(seed=seed, options=options)
+        oracle.reset(env)
+        for a in actions[:target]:
+            _, _, _, _, info = env.step(a)
+        return info, False, {"switch_step": switch, "drive_steps": target,
+                             "side": "before" if target < switch else "after",
+                             "last_action": actions[target - 1] if target else None}
+    # policy: pi_base in closed loop for t ~ U{0..max_steps} env steps (whole chunks, cut at t)
+    from topovla_ms.policies import PolicyObservation
+
+    u = env.unwrapped
+    target = int(rng.integers(0, cfg.max_steps + 1))
+    vla.reset()
+    t, done = 0, False
+    while t < target and not done:
+        obs = PolicyObservation(rgb=u.render_scene_rgb().cpu(), state=u.robot_state().float().cpu(),
+                                instruction=[u.instruction])
+        chunk = vla.act(obs).clamp(-1, 1)
+        for k in range(chunk.shape[1]):
+            if t >= target:
+                break
+            last = chunk[:, k].float().cpu()
+            _, _, term, trunc, info = env.step(chunk[:, k])
+            t += 1
+            if bool(torch.as_tensor(term).any() | torch.as_tensor(trunc).any()):
+                done = True
+                break
+    return info, done, {"policy_steps": t, "last_action": last}
 
 
 # ------------------------------------------------------------------------------------------ metrics
@@ -417,7 +549,11 @@ def markdown_table(result: Mapping) -> str:
     name = result["label"]
     title = ("**Table II. VLM prediction accuracy (%) for the virtual h^v-signature on unseen configurations, "
              "95% Wilson CI**")
-    lines = [title, "", f"| Task | {name} |", "|---|---|"]
+    lines = [title, ""]
+    if result.get("split"):
+        sp = result["split"]
+        lines += [f"Split: **{sp['split']}** (configuration seeds {sp['first_seed']}..{sp['last_seed']}).", ""]
+    lines += [f"| Task | {name} |", "|---|---|"]
     for task, m in result["tasks"].items():
         lines.append(f"| {TASK_LABELS.get(task, task)} | {_pct(m)} |")
     if len(result["tasks"]) > 1:
@@ -493,6 +629,113 @@ def _nan_to_none(x: Any) -> Any:
     return None if isinstance(x, float) and math.isnan(x) else x
 
 
+# ------------------------------------------------------------------------------------------ Table II sets
+
+SAMPLER_KEYS = {"configurations", "seed", "image_size", "mismatch_prob", "oracle_steps", "action_noise", "random_steps",
+                "random_scale", "domain_randomization", "env_kwargs", "mode", "max_steps", "near_steps"}
+
+
+def recipe_label(vlm_dir: str | Path) -> str:
+    """How the VLM was trained, read from its pipeline stage folder: the paper's recipe (D_train only) or
+    the extended one (plus simulator-labelled configurations, `train_vlm.hv_configurations`)."""
+    if (Path(vlm_dir) / "hv_configs" / "manifest.json").is_file():
+        return "extended recipe: D_train + simulator-labelled configurations"
+    return "paper recipe: D_train only"
+
+
+def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = "val",
+             reset: Mapping[str, Any] | None = None, sets: Mapping[str, Mapping[str, Any] | None] | None = None,
+             data: Sequence[str | Path] = (), batch_size: int = 32, policy: str | Path | None = None,
+             label: str | None = None, progress: bool = False) -> dict:
+    """Table II on `split`: the reset-state set (`reset`: sample_configurations settings, as before) and the
+    held-out `sets` (names in `SET_DEFAULTS`, each `{configurations: n, ...overrides}`), each sampled into
+    `out/<set>/configs` from its own seed sub-block (`splits.first_seed("eval_vlm", split, set)`) and scored
+    per class. The reset set's outputs stay in `out/` (vlm_eval.json/md, confusion.png); each other set's in
+    `out/<set>/`; all of them in `out/table2.json` and `out/table2.md`. Returns the table2 dict."""
+    from topovla_ms import splits
+
+    out = Path(out)
+    results: dict[str, dict] = {}
+    plan: dict[str, dict[str, Any]] = {"reset": dict(reset or {})}
+    for name, over in (sets or {}).items():
+        if name not in SET_DEFAULTS:
+            raise ValueError(f"unknown Table II set {name!r}; known: {['reset', *SET_DEFAULTS]}")
+        plan[name] = {**SET_DEFAULTS[name], **dict(over or {})}
+    for name, cfg in plan.items():
+        unknown = set(cfg) - SAMPLER_KEYS
+        if unknown:
+            raise ValueError(f"eval_vlm set {name!r}: unknown keys {sorted(unknown)}; known: {sorted(SAMPLER_KEYS)}")
+        if name == "near_post" and not task_has_mismatched_starts(task):
+            raise ValueError(f"the near_post set needs mismatched starts (Box Pickup); {task!r} has none")
+        if cfg.get("mode") == "policy" and policy is None:
+            raise ValueError(f"eval_vlm set {name!r} runs pi_base: give its checkpoint (policy=...)")
+    for name, cfg in plan.items():
+        cfg = dict(cfg)
+        n = int(cfg.pop("configurations", 100))
+        seed = int(cfg.pop("seed", splits.first_seed("eval_vlm", split, name)))
+        splits.check_seeds("eval_vlm", split, seed, n)
+        if seed + n > splits.first_seed("eval_vlm", split, name) + splits.VLM_SET_WIDTH and split == "test":
+            raise ValueError(f"eval_vlm set {name!r}: {n} configurations overflow the set's seed sub-block")
+        cfg.setdefault("mismatch_prob", default_mismatch_prob(task))
+        folder = out / "configs" if name == "reset" else out / name / "configs"
+        configs = sample_configurations(task, n, seed, out=folder, progress=progress,
+                                        policy=policy if cfg.get("mode") == "policy" else None, **cfg)
+        dirs = [configs, *data] if name == "reset" else [configs]
+        res = evaluate_vlm(vlm, dirs, batch_size=batch_size, label=label)
+        res["split"] = splits.describe("eval_vlm", split, seed, n)
+        res["set"] = name
+        results[name] = res
+        write_outputs(res, out if name == "reset" else out / name)
+    table = {"split": split, "task": task, "label": label or results["reset"]["label"],
+             "sets": {k: {"split": v["split"], "frames": v["frames"], "hv_invalid_frames": v["hv_invalid_frames"],
+                          "hv": v["hv"], "tasks": v["tasks"]} for k, v in results.items()}}
+    from topovla_ms.data.format import atomic_write_json
+
+    atomic_write_json(out / "table2.json", _nan_to_none(table))
+    (out / "table2.md").write_text(sets_markdown(table))
+    return table
+
+
+SET_LABELS = {"reset": "reset states", "oracle": "oracle rollouts (every subgoal)", "rollout": "pi_base closed-loop frames",
+              "dr": "domain-randomized", "near_post": "near the post (just inside / outside the gate)"}
+
+
+def sets_markdown(table: Mapping) -> str:
+    """Table II per set and per true class, the split and the VLM's recipe stated."""
+    lines = [f"**Table II. VLM h^v accuracy (%) per held-out set and true class, 95% Wilson CI** "
+             f"(split: {table['split']}; {table['label']})", "",
+             "| Set | all | " + " | ".join(f"h^v = {c}" for c in _classes(table)) + " |",
+             "|---|---|" + "---|" * len(_classes(table))]
+    for name, r in table["sets"].items():
+        per = r["hv"]["per_class"]
+        lines.append(f"| {SET_LABELS.get(name, name)} | {_pct(r['hv'])} | "
+                     + " | ".join(_pct(per.get(c)) for c in _classes(table)) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _classes(table: Mapping) -> list[str]:
+    return sorted({c for r in table["sets"].values() for c in r["hv"]["per_class"]}, key=int)
+
+
+def run_eval_vlm_section(section: Mapping[str, Any], vlm_dir: str | Path, out: str | Path,
+                         policy: str | Path | None = None) -> dict:
+    """The pipeline's `eval_vlm` stage: `split`, the reset set's sampler settings at the top level (as
+    before), `sets` (the held-out sets), `data`, `batch_size`."""
+    s = dict(section)
+    unknown = set(s) - EVAL_VLM_KEYS
+    if unknown or "task" not in s:
+        raise ValueError(f"eval_vlm: needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
+    task, split = s.pop("task"), str(s.pop("split", "val"))
+    data, batch_size = [Path(d) for d in s.pop("data", [])], int(s.pop("batch_size", 32))
+    sets = s.pop("sets", None) or {}
+    table = run_sets(vlm_dir, task, out, split=split, reset=s, sets=sets, data=data, batch_size=batch_size,
+                     policy=policy, label=recipe_label(vlm_dir), progress=True)
+    reset = table["sets"]["reset"]
+    return {"split": split, "hv_accuracy": reset["hv"]["accuracy"], "hv_ci95": reset["hv"]["ci95"],
+            "frames": reset["frames"], "sets": {k: v["hv"]["accuracy"] for k, v in table["sets"].items()},
+            "report": str(Path(out) / "table2.md")}
+
+
 # ------------------------------------------------------------------------------------------ CLI
 
 
@@ -501,7 +744,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", nargs="+", default=[], help="dataset folders to evaluate on (e.g. held-out augmentation)")
     p.add_argument("--task", help="also sample --configurations unseen configurations of this task")
     p.add_argument("--configurations", type=int, default=100, help="how many (default: %(default)s, as the paper)")
-    p.add_argument("--seed", type=int, default=HELDOUT_SEED, help="first held-out seed (default: %(default)s)")
+    p.add_argument("--split", choices=("val", "test"), default="val",
+                   help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)")
+    p.add_argument("--sets", nargs="*", default=[], choices=sorted(SET_DEFAULTS),
+                   help="also these held-out Table II sets (--configurations each), beside the reset states")
+    p.add_argument("--policy", help="pi_base checkpoint (for the rollout set)")
+    p.add_argument("--seed", type=int, default=None, help="first seed of the reset set (default: the split's)")
     p.add_argument("--image-size", type=int, nargs=2, default=(224, 224), metavar=("H", "W"))
     p.add_argument("--mismatch-prob", type=float, default=None,
                    help="share of mismatched starts (default: 0.5 where the task has them, else none)")
@@ -536,17 +784,37 @@ def run(args: argparse.Namespace) -> int:
     from topovla_ms.learners.checkpoint import resolve_checkpoint
 
     resolve_checkpoint(args.vlm)  # a bad checkpoint is an error before minutes of sampling, not after
+    from topovla_ms import splits
+
     dirs = list(args.data)
+    if args.task and args.sets:
+        reset = {"configurations": args.configurations, "image_size": tuple(args.image_size),
+                 "oracle_steps": args.oracle_steps, "action_noise": args.action_noise, "random_steps": args.random_steps,
+                 "random_scale": args.random_scale, "domain_randomization": args.domain_randomization}
+        for k, v in (("seed", args.seed), ("mismatch_prob", args.mismatch_prob)):
+            if v is not None:
+                reset[k] = v
+        sets = {name: {"configurations": args.configurations, "image_size": tuple(args.image_size)} for name in args.sets}
+        table = run_sets(args.vlm, args.task, args.out, split=args.split, reset=reset, sets=sets, data=dirs,
+                         batch_size=args.batch_size, policy=args.policy, progress=True)
+        print(sets_markdown(table), end="")
+        print(f"written to {args.out}/table2.json, table2.md (and one folder per set)")
+        return 0
     if args.task:
         mp = args.mismatch_prob if args.mismatch_prob is not None else default_mismatch_prob(args.task)
-        dirs.append(sample_configurations(args.task, args.configurations, args.seed, tuple(args.image_size), mp,
+        seed = args.seed if args.seed is not None else splits.first_seed("eval_vlm", args.split)
+        splits.check_seeds("eval_vlm", args.split, seed, args.configurations)
+        dirs.append(sample_configurations(args.task, args.configurations, seed, tuple(args.image_size), mp,
                                           out=Path(args.out) / "configs" / args.task, oracle_steps=args.oracle_steps,
                                           action_noise=args.action_noise, random_steps=args.random_steps,
                                           random_scale=args.random_scale,
                                           domain_randomization=args.domain_randomization, progress=True))
     if not dirs:
         raise ValueError("nothing to evaluate: give --data folders and/or --task")
-    res = evaluate_vlm(args.vlm, dirs, out=args.out, batch_size=args.batch_size)
+    res = evaluate_vlm(args.vlm, dirs, batch_size=args.batch_size)
+    if args.task:
+        res["split"] = splits.describe("eval_vlm", args.split, seed, args.configurations)
+    write_outputs(res, args.out)
     print(markdown_table(res), end="")
     print(f"written to {args.out}/vlm_eval.json, vlm_eval.md, confusion.png")
     return 0
