@@ -13,7 +13,7 @@ import sys
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "pipeline": ("topovla_ms.pipeline", "run the whole pipeline (collect -> ... -> evaluate), cached and resumable"),
-    "evaluate": ("topovla_ms.evaluate", "closed-loop evaluation of methods (base, peek, ours, ours-gt, oracle)"),
+    "evaluate": ("topovla_ms.evaluate", "closed-loop evaluation of methods (base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle)"),
     "llamafactory-recipe": ("topovla_ms.learners.vlm.llamafactory",
                             "write a LLaMA-Factory training YAML with the paper's VLM settings"),
     "hv-demo": ("topovla_ms.hv_demo", "compute h^v for the bundled example loops and print them"),
@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-vla": ("topovla_ms.train_vla", "train, resume or fine-tune a VLA (native flow-matching policy) on dataset folders"),
     "train-vlm": ("topovla_ms.train_vlm", "train, resume or fine-tune the VLM (h^v + waypoint calls) on dataset folders"),
     "eval-vlm": ("topovla_ms.vlm_eval", "VLM h^v accuracy on unseen configurations (Table II) and waypoint error"),
+    "tables": ("topovla_ms.tables", "Tables I and II (mean, spread, pooled CI over pipeline seeds) from results/<task>/seed<k>/"),
 }
 
 

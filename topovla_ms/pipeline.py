@@ -320,9 +320,12 @@ def run_pipeline(config: str | Path | Mapping[str, Any], *, out_dir: str | Path 
     report = root / "evaluate" / "report.md"
     if report.is_file():
         shutil.copy(report, root / "report.md")
-        for name in ("success.png", "results.json"):
+        for name in ("success.png", "results.json", "trials.csv"):
             if (root / "evaluate" / name).is_file():
                 shutil.copy(root / "evaluate" / name, root / name)
+    for name in ("table2.json", "table2.md"):  # Table II per held-out set (`topovla tables` reads table2.json)
+        if (root / "eval_vlm" / name).is_file():
+            shutil.copy(root / "eval_vlm" / name, root / name)
     (root / "timings.json").write_text(json.dumps(
         {o.name: {"seconds": o.seconds, "skipped": o.skipped} for o in outcomes} | {"total": time.time() - t0},
         indent=2))

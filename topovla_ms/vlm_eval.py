@@ -50,7 +50,7 @@ EVAL_VLM_KEYS = {"task", "configurations", "seed", "image_size", "mismatch_prob"
 MODES = ("random", "subgoal", "near_switch", "policy")
 # the extra held-out sets of the `eval_vlm.sets` section: their sampler defaults (overridable per set)
 SET_DEFAULTS: dict[str, dict[str, Any]] = {
-    # states along clean-ish oracle rollouts, configuration i stopped inside subgoal i mod S (every subgoal)
+    # states along clean-ish oracle rollouts, configuration i stopped inside its (i mod S)-th subgoal (all covered)
     "oracle": {"mode": "subgoal", "oracle_steps": 10, "action_noise": 0.05},
     # what the VLM really sees: frames of pi_base's closed-loop rollouts, at a random step
     "rollout": {"mode": "policy", "max_steps": 150},
@@ -85,7 +85,7 @@ class SampleConfig:
     sim_backend: str = "physx_cpu"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     # how the state is reached (MODES): "random" (above: k oracle + r random steps), "subgoal" (the oracle until
-    # configuration i is inside subgoal i mod S, then k ~ U{0..oracle_steps} more), "near_switch" (a state
+    # configuration i is inside the (i mod S)-th subgoal of its rollout, then k ~ U{0..oracle_steps} more), "near_switch" (a state
     # within +-near_steps of the step where h^v changes along the oracle's rollout), "policy" (the VLA
     # `policy` in closed loop for t ~ U{0..max_steps} steps)
     mode: str = "random"
@@ -291,7 +291,10 @@ def _drive(env: Any, oracle: Any, cfg: SampleConfig, rng: np.random.Generator, i
     last = None
     if cfg.mode == "subgoal":
         names = list(getattr(oracle, "subgoal_names", [])) or ["done"]
-        want = i % len(names)  # configuration i stops inside subgoal i mod S: every subgoal is covered
+        start = min(int(oracle.subgoal_index.reshape(-1)[0]), len(names) - 1)
+        # configuration i stops inside the (i mod S')-th subgoal its rollout passes through (S' of them: a
+        # nominal Box Pickup start skips retract / around_post), so every subgoal is covered
+        want = start + i % (len(names) - start)
         steps = 0
         while int(oracle.subgoal_index.reshape(-1)[0]) < want and steps < cfg.max_steps:
             last, info, done = _oracle_step(env, oracle, cfg, rng)

@@ -1,0 +1,106 @@
+"""`topovla tables`: Tables I and II and the mismatched-start table from fixture result folders."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from topovla_ms import splits
+from topovla_ms.report import TrialResult, wilson_interval, write_report
+from topovla_ms.tables import collect, compose
+
+# successes out of 10 per pipeline seed (0, 1, 2); Box Pickup: seeds 0..9, the even ones mismatched
+BOX = {"base": [2, 3, 4], "ours": [6, 7, 8]}
+ROPE = {"base": [5, 5, 5], "ours": [4, 5, 6]}
+
+
+def _write_seed(root, task, k, successes: dict[str, int], split="test", mismatched=True):
+    first = splits.first_seed("evaluate", split)
+    trials = []
+    for method, s in successes.items():
+        for i in range(10):
+            mm = mismatched and i % 2 == 0
+            # successes fill the nominal starts first, then the mismatched ones
+            order = [j for j in range(10) if not (mismatched and j % 2 == 0)] + [j for j in range(10) if mismatched and j % 2 == 0]
+            trials.append(TrialResult(method, task, first + i, success=i in order[:s], mismatched_start=mm,
+                                      reached_h_star=(not mm) or method == "ours", length=50))
+    meta = splits.describe("evaluate", split, first, 10)
+    write_report(trials, root / task / f"seed{k}", meta=meta)
+
+
+def _table2(root, task, k, correct: int, class1_correct: int):
+    table = {"split": "test", "task": task, "label": "extended recipe: D_train + simulator-labelled configurations",
+             "sets": {"reset": {"hv": {"correct": correct, "n": 20, "per_class": {
+                 "0": {"correct": correct - class1_correct, "n": 10}, "1": {"correct": class1_correct, "n": 10}}}},
+                      "near_post": {"hv": {"correct": 5, "n": 10, "per_class": {
+                          "0": {"correct": 5, "n": 5}, "1": {"correct": 0, "n": 5}}}}}}
+    (root / task / f"seed{k}" / "table2.json").write_text(json.dumps(table))
+
+
+@pytest.fixture
+def results(tmp_path):
+    root = tmp_path / "results"
+    for k in range(3):
+        _write_seed(root, "box_pickup", k, {m: v[k] for m, v in BOX.items()})
+        _write_seed(root, "rope_pulling", k, {m: v[k] for m, v in ROPE.items()}, mismatched=False)
+        _table2(root, "box_pickup", k, correct=15 + k, class1_correct=5 + k)
+    return root
+
+
+def test_tables_mean_spread_and_pooled_wilson(results):
+    md, data = compose(results)
+    # Table I: rows methods, columns tasks in the paper's order (Rope, then Box)
+    assert md.startswith("**Table I.")
+    head = next(line for line in md.splitlines() if line.startswith("| Method |"))
+    assert head.index("Rope Pulling") < head.index("Box Pickup")
+    lo, hi = wilson_interval(21, 30)  # ours on Box Pickup: 6 + 7 + 8 of 30
+    assert f"| Ours | 50 ± 10 [" in md  # Rope: 40, 50, 60 -> mean 50, sd 10
+    assert f"70 ± 10 [{100 * lo:.0f}, {100 * hi:.0f}] 3x10" in md
+    assert "| Base policy | 50 ± 0 [" in md  # 5, 5, 5 of 10: no spread
+    box = data["box_pickup"]["success"]["ours"]
+    assert box["per_seed"] == [0.6, 0.7, 0.8] and box["pooled"] == {"k": 21, "n": 30, "ci95": [lo, hi]}
+    assert abs(box["spread"] - 0.1) < 1e-9 and abs(box["mean"] - 0.7) < 1e-9
+    assert "test split, pipeline seeds [0, 1, 2], 10 evaluation seeds from 2000000" in md
+    # the mismatched-start table is its own, correctly named table, for tasks with mismatched starts only
+    assert "**Mismatched starts (h^v_0 != h*)" in md and "Table III." not in md
+    assert "the paper's Table III is its hardware experiment" in md and "Rope Pulling: task success" not in md
+    # ours: successes fill nominal starts first: 6, 7, 8 of 10 -> 1, 2, 3 of 5 mismatched; corrected 5/5
+    mm = data["box_pickup"]["mismatched_success"]["ours"]
+    assert mm["per_seed"] == [0.2, 0.4, 0.6] and data["box_pickup"]["correction"]["ours"]["pooled"]["k"] == 15
+    # Table II per set and per class, split and recipe stated
+    t2 = data["box_pickup"]["table2"]
+    assert t2["reset"]["all"]["per_seed"] == [0.75, 0.8, 0.85] and t2["reset"]["h^v = 1"]["pooled"]["k"] == 18
+    assert "Table II." in md and "near the post" in md and "test split, extended recipe" in md
+
+
+def test_tables_refuse_mixed_splits_and_bad_files(results, tmp_path):
+    _write_seed(results, "box_pickup", 3, {"base": 1}, split="val")
+    with pytest.raises(ValueError, match="different splits"):
+        collect(results)
+    (results / "box_pickup" / "seed3" / "results.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a results file"):
+        collect(results)
+    (results / "box_pickup" / "seed3" / "results.json").unlink()
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        collect(results)
+    # a trials.csv that disagrees with its results.json is caught
+    import shutil
+
+    shutil.rmtree(results / "box_pickup" / "seed3")
+    csv = results / "box_pickup" / "seed0" / "trials.csv"
+    csv.write_text("\n".join(csv.read_text().splitlines()[:-1]) + "\n")
+    with pytest.raises(ValueError, match="trials.csv has 19 trials"):
+        collect(results)
+    with pytest.raises(ValueError, match="no <task>/seed<k>/"):
+        collect(tmp_path)
+
+
+def test_tables_command(results, tmp_path, capsys):
+    from topovla_ms.cli import main
+
+    assert main(["tables", str(results), "--json", str(tmp_path / "t.json"), "--out", str(tmp_path / "t.md")]) == 0
+    printed = capsys.readouterr().out
+    assert "Table I." in printed and "Table II." in printed
+    assert (tmp_path / "t.md").read_text() == printed
+    assert json.loads((tmp_path / "t.json").read_text())["box_pickup"]["split"] == "test"
