@@ -99,7 +99,8 @@ def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
     stages = {s.name: s.section for s in build_stages(cfg)}
     load_config(CollectConfig, stages["collect"])
     load_config(AugmentConfig, stages["augment"])
-    for name in ("train_base", "train_vla", "train_vlm", "train_peek_vlm", "train_peek_vla"):
+    for name in ("train_base", "train_vla", "train_vlm", "train_peek_vlm", "train_peek_vla", "train_peek_vlm_dtrain",
+                 "train_peek_vla_dtrain"):
         if name in stages:
             make_config(stages[name]["policy"], stages[name]["model"])
             TrainConfig.from_dict(stages[name]["train"])

@@ -166,7 +166,8 @@ def test_cli_and_bad_inputs(synthetic_dirs, tmp_path):
 
 
 @pytest.mark.parametrize("preset", ["configs/quickstart.yaml", "configs/pipeline/cable_threading.yaml",
-                                    "configs/pipeline/paper_box_pickup.yaml"])
+                                    "configs/pipeline/paper_box_pickup.yaml", "configs/pipeline/box_pickup.yaml",
+                                    "configs/pipeline/rope_pulling.yaml"])
 def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     from pathlib import Path
 
@@ -177,7 +178,13 @@ def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     cfg = resolve_config(root / preset)
     stage = next(s for s in build_stages(cfg) if s.name == "eval_vlm")
     assert stage.section["task"] == cfg["task"] and set(stage.section) <= EVAL_VLM_KEYS
-    assert list(stage.deps) == ["train_vlm"]
+    from topovla_ms.vlm_eval import set_plan
+
+    sec = {k: v for k, v in stage.section.items() if k not in ("task", "split", "sets", "data", "batch_size")}
+    set_plan(cfg["task"], sec, stage.section.get("sets"))  # unknown sets / keys fail here, not after training
+    # the pi_base rollout set reads pi_base as well
+    assert list(stage.deps) == (["train_base", "train_vlm"] if "rollout" in (stage.section.get("sets") or {})
+                                else ["train_vlm"])
 
 
 class _FakeEnv:

@@ -309,9 +309,13 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
 
 
 def run_pipeline(config: str | Path | Mapping[str, Any], *, out_dir: str | Path | None = None,
-                 only: list[str] | None = None, force: list[str] = (), jobs: int | None = None) -> list[StageOutcome]:
-    """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1)."""
+                 only: list[str] | None = None, force: list[str] = (), jobs: int | None = None,
+                 seed: int | None = None) -> list[StageOutcome]:
+    """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1);
+    `seed`: the pipeline seed, overriding the config's (`topovla_ms.splits.apply_pipeline_seed`)."""
     cfg = resolve_config(config)
+    if seed is not None:
+        cfg["seed"] = seed
     root = Path(out_dir or cfg["out_dir"])
     root.mkdir(parents=True, exist_ok=True)
     (root / "pipeline_config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
@@ -338,10 +342,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", action="append", choices=STAGE_NAMES, help="run only this stage (repeatable)")
     p.add_argument("--force", action="append", default=[], choices=STAGE_NAMES, help="re-run this stage")
     p.add_argument("--jobs", type=int, help="stages run at once when independent (default: the config's jobs)")
+    p.add_argument("--seed", type=int, help="pipeline seed 0-9: other demonstrations, Algorithm 1 draws and "
+                                            "initialisations, same evaluation seeds (default: the config's seed)")
 
 
 def run(args: argparse.Namespace) -> int:
-    outcomes = run_pipeline(args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs)
+    outcomes = run_pipeline(args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs,
+                            seed=args.seed)
     print("\n[pipeline] stages:")
     for o in outcomes:
         state = "cached" if o.skipped else f"{o.seconds:.0f} s"

@@ -169,6 +169,7 @@ def sample_configurations(
     progress: bool = False,
     env_factory: Callable[[SampleConfig], Any] = _make_env,
     oracle_factory: Callable[[Any], Any] = _make_oracle,
+    close_env: bool = True,
 ) -> Path:
     """Write `n` unseen, simulator-labelled configurations of `task` into the dataset folder `out`.
 
@@ -261,7 +262,8 @@ def sample_configurations(
             ep.info["index"] = i
             writer.add(ep, index=i, seconds=time.perf_counter() - t0)
     finally:
-        env.close()
+        if close_env:
+            env.close()
     return out
 
 
@@ -659,6 +661,57 @@ def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = 
 
     out = Path(out)
     results: dict[str, dict] = {}
+    envs: dict[str, Any] = {}  # sets with the same env settings share one env (building one costs ~30 s)
+
+    def env_factory(c: SampleConfig) -> Any:
+        key = json.dumps([c.task, c.image_size, c.domain_randomization, c.sim_backend, c.env_kwargs],
+                         sort_keys=True, default=str)
+        if key not in envs:
+            envs[key] = _make_env(c)
+        return envs[key]
+
+    plan = set_plan(task, reset, sets, has_policy=policy is not None)
+    try:
+        _run_plan(plan, vlm, task, out, split, data, batch_size, policy, label, progress, env_factory, results)
+    finally:
+        for env in envs.values():
+            env.close()
+    table = {"split": split, "task": task, "label": label or results["reset"]["label"],
+             "sets": {k: {"split": v["split"], "frames": v["frames"], "hv_invalid_frames": v["hv_invalid_frames"],
+                          "hv": v["hv"], "tasks": v["tasks"]} for k, v in results.items()}}
+    from topovla_ms.data.format import atomic_write_json
+
+    atomic_write_json(out / "table2.json", _nan_to_none(table))
+    (out / "table2.md").write_text(sets_markdown(table))
+    return table
+
+
+def _run_plan(plan, vlm, task, out, split, data, batch_size, policy, label, progress, env_factory, results) -> None:
+    from topovla_ms import splits
+
+    for name, cfg in plan.items():
+        cfg = dict(cfg)
+        n = int(cfg.pop("configurations", 100))
+        seed = int(cfg.pop("seed", splits.first_seed("eval_vlm", split, name)))
+        splits.check_seeds("eval_vlm", split, seed, n)
+        if seed + n > splits.first_seed("eval_vlm", split, name) + splits.VLM_SET_WIDTH and split == "test":
+            raise ValueError(f"eval_vlm set {name!r}: {n} configurations overflow the set's seed sub-block")
+        cfg.setdefault("mismatch_prob", default_mismatch_prob(task))
+        folder = out / "configs" if name == "reset" else out / name / "configs"
+        configs = sample_configurations(task, n, seed, out=folder, progress=progress, env_factory=env_factory,
+                                        close_env=False, policy=policy if cfg.get("mode") == "policy" else None, **cfg)
+        dirs = [configs, *data] if name == "reset" else [configs]
+        res = evaluate_vlm(vlm, dirs, batch_size=batch_size, label=label)
+        res["split"] = splits.describe("eval_vlm", split, seed, n)
+        res["set"] = name
+        results[name] = res
+        write_outputs(res, out if name == "reset" else out / name)
+
+
+def set_plan(task: str, reset: Mapping[str, Any] | None, sets: Mapping[str, Any] | None, *,
+             has_policy: bool = True) -> dict[str, dict[str, Any]]:
+    """The sets `run_sets` samples, with their defaults filled in; unknown sets / keys are errors here,
+    before any sampling (and in the preset tests, before any run)."""
     plan: dict[str, dict[str, Any]] = {"reset": dict(reset or {})}
     for name, over in (sets or {}).items():
         if name not in SET_DEFAULTS:
@@ -670,33 +723,9 @@ def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = 
             raise ValueError(f"eval_vlm set {name!r}: unknown keys {sorted(unknown)}; known: {sorted(SAMPLER_KEYS)}")
         if name == "near_post" and not task_has_mismatched_starts(task):
             raise ValueError(f"the near_post set needs mismatched starts (Box Pickup); {task!r} has none")
-        if cfg.get("mode") == "policy" and policy is None:
+        if cfg.get("mode") == "policy" and not has_policy:
             raise ValueError(f"eval_vlm set {name!r} runs pi_base: give its checkpoint (policy=...)")
-    for name, cfg in plan.items():
-        cfg = dict(cfg)
-        n = int(cfg.pop("configurations", 100))
-        seed = int(cfg.pop("seed", splits.first_seed("eval_vlm", split, name)))
-        splits.check_seeds("eval_vlm", split, seed, n)
-        if seed + n > splits.first_seed("eval_vlm", split, name) + splits.VLM_SET_WIDTH and split == "test":
-            raise ValueError(f"eval_vlm set {name!r}: {n} configurations overflow the set's seed sub-block")
-        cfg.setdefault("mismatch_prob", default_mismatch_prob(task))
-        folder = out / "configs" if name == "reset" else out / name / "configs"
-        configs = sample_configurations(task, n, seed, out=folder, progress=progress,
-                                        policy=policy if cfg.get("mode") == "policy" else None, **cfg)
-        dirs = [configs, *data] if name == "reset" else [configs]
-        res = evaluate_vlm(vlm, dirs, batch_size=batch_size, label=label)
-        res["split"] = splits.describe("eval_vlm", split, seed, n)
-        res["set"] = name
-        results[name] = res
-        write_outputs(res, out if name == "reset" else out / name)
-    table = {"split": split, "task": task, "label": label or results["reset"]["label"],
-             "sets": {k: {"split": v["split"], "frames": v["frames"], "hv_invalid_frames": v["hv_invalid_frames"],
-                          "hv": v["hv"], "tasks": v["tasks"]} for k, v in results.items()}}
-    from topovla_ms.data.format import atomic_write_json
-
-    atomic_write_json(out / "table2.json", _nan_to_none(table))
-    (out / "table2.md").write_text(sets_markdown(table))
-    return table
+    return plan
 
 
 SET_LABELS = {"reset": "reset states", "oracle": "oracle rollouts (every subgoal)", "rollout": "pi_base closed-loop frames",

@@ -1,5 +1,8 @@
-# Cable Threading end to end (h^v_0 = 0 -> h* = 1), native models on a CPU; ~an hour on 2 cores.
-#   topovla pipeline --config configs/pipeline/cable_threading.yaml
+# Cable Threading (h^v_0 = 0 -> h* = 1) at the standard CPU scale of the reported runs (issue 14): all
+# methods, one pipeline seed in about 90 minutes on 2 cores. Reported results: pipeline seeds 0, 1, 2 on
+# the test split, e.g.
+#   topovla pipeline --config configs/pipeline/cable_threading.yaml --seed 1 --out ../topovla_runs/cable_threading/seed1
+# 50 trials per method is the issue's floor (the paper's count is 100) so that the seven methods fit.
 out_dir: runs/cable_threading
 task: cable_threading
 seed: 0
@@ -9,8 +12,9 @@ collect:
   episodes: 30
   image_size: [128, 128]
 train_base:
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 1000}
+  # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
+  preset: &vla_recipe configs/vla/quickstart.yaml
+  train: &vla_train {steps: 1000}
 augment:
   episodes: 10
   seed: 10000
@@ -24,24 +28,33 @@ train_vlm:
   data: {balance: hv}
   hv_configurations: {configurations: 300, image_size: 128, oracle_steps: 40}  # h^v = 1 only once threaded (mid-episode)
 eval_vlm:
+  split: test
   configurations: 100
   image_size: 128
-  seed: 500000
   oracle_steps: 30             # start states all have h^v = 0; up to 30 oracle steps gives ~60% threaded
+  sets:
+    oracle: {configurations: 50, image_size: 128}
+    rollout: {configurations: 50, image_size: 128}
+    dr: {configurations: 50, image_size: 128}
 train_vla:
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 1000}
-train_peek_vlm:
+  preset: *vla_recipe
+  train: *vla_train
+train_peek_vlm: &peek_vlm
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm
   train: {steps: 1000}
 train_peek_vla:
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 1000}
+  preset: *vla_recipe
+  train: *vla_train
+train_peek_vlm_dtrain: *peek_vlm
+train_peek_vla_dtrain:
+  preset: *vla_recipe
+  train: *vla_train
 evaluate:
-  methods: [base, peek, ours, oracle]
-  trials: 100                  # the paper's count for Cable Threading
-  seed: 100000
+  split: test
+  methods: [base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle]
+  trials: 50
   image_size: 128
   workers: 2
   videos: 2
+  gt_prompts: {num_candidates: 4}

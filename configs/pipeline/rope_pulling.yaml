@@ -1,5 +1,7 @@
-# Rope Pulling end to end (h^v = h* = 0 throughout: checks the pipeline does not hurt nominal skill).
-#   topovla pipeline --config configs/pipeline/rope_pulling.yaml
+# Rope Pulling (h^v = h* = 0 throughout: checks the pipeline does not hurt nominal skill) at the standard
+# CPU scale of the reported runs (issue 14): all methods, one pipeline seed in about 90 minutes on 2 cores.
+# Reported results: pipeline seeds 0, 1, 2 on the test split, e.g.
+#   topovla pipeline --config configs/pipeline/rope_pulling.yaml --seed 1 --out ../topovla_runs/rope_pulling/seed1
 out_dir: runs/rope_pulling
 task: rope_pulling
 seed: 0
@@ -9,8 +11,9 @@ collect:
   episodes: 30
   image_size: [128, 128]
 train_base:
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 1000}
+  # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
+  preset: &vla_recipe configs/vla/quickstart.yaml
+  train: &vla_train {steps: 1000}
 augment:                       # perturbations never change h^v here, so D_corr / D_cont stay empty
   episodes: 4
   seed: 10000
@@ -20,20 +23,32 @@ augment:                       # perturbations never change h^v here, so D_corr 
 train_vlm:
   preset: configs/vlm/quickstart.yaml
   train: {steps: 500}
+eval_vlm:                      # every configuration has h^v = 0 here: Table II's Rope row is one class
+  split: test
+  configurations: 100
+  image_size: 128
+  sets:
+    oracle: {configurations: 50, image_size: 128}
+    dr: {configurations: 50, image_size: 128}
 train_vla:
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 1000}
-train_peek_vlm:
+  preset: *vla_recipe
+  train: *vla_train
+train_peek_vlm: &peek_vlm
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm
   train: {steps: 1000}
 train_peek_vla:
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 1000}
+  preset: *vla_recipe
+  train: *vla_train
+train_peek_vlm_dtrain: *peek_vlm
+train_peek_vla_dtrain:
+  preset: *vla_recipe
+  train: *vla_train
 evaluate:
-  methods: [base, peek, ours, oracle]
+  split: test
+  methods: [base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle]
   trials: 50                   # the paper's count for Rope Pulling
-  seed: 100000
   image_size: 128
   workers: 2
   videos: 2
+  gt_prompts: {num_candidates: 4}
