@@ -91,7 +91,8 @@ def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 10 and {r["method"] for r in rows} == set(names)
     md = paths["markdown"].read_text()
-    assert "Table I" in md and "Table III" in md and "Oracle" in md
+    assert "Table I" in md and "Mismatched starts" in md and "Oracle" in md
+    assert "Split: **custom** (evaluation seeds 7..8)" in md  # seeds outside the val / test blocks
     assert paths["plot"].stat().st_size > 1000
     summary = json.loads(paths["json"].read_text())["summaries"]
     assert {s["method"]: s["trials"] for s in summary} == dict.fromkeys(names, 2)
@@ -103,7 +104,8 @@ def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
 
     videos = {t.method: t.video for t in trials if t.video}
     assert set(videos) == set(names) and all("seed7" in v for v in videos.values())
-    with av.open(videos["ours"]) as c:
+    assert videos["ours"] == "videos/ours_seed7.mp4"  # relative to the evaluation folder
+    with av.open(str(tmp_path / "a" / videos["ours"])) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) == 2 and frames[0].shape == (IMAGE, IMAGE, 3)
 
@@ -111,6 +113,45 @@ def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
     # wall-clock limit, so under load it may find another path)
     again = load_trials(evaluate(cfg, methods[1:2], tmp_path / "b", progress=False)["json"])
     assert without_video(again) == without_video(trials[2:4])
+
+
+@pytest.mark.sim
+def test_noprompt_and_peek_train_rollouts_and_the_per_update_log(ckpts, tmp_path):
+    """ours-noprompt is ours' VLA on raw images (same checkpoint as base here: identical trials), peek-train is
+    PEEK with other checkpoints (the same here: identical to peek); every update is logged."""
+    methods = [MethodSpec("base", vla=ckpts["vla"]), MethodSpec("ours-noprompt", vla=ckpts["vla"]),
+               MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+               MethodSpec("peek-train", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+               MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"])]
+    paths = evaluate(small(), methods, tmp_path / "a", progress=False)
+    trials = {(t.method, t.seed): t for t in load_trials(paths["json"])}
+    strip = lambda t: {k: v for k, v in asdict(t).items() if k not in ("method", "video", "updates")}
+    for s in (7, 8):
+        assert strip(trials["ours-noprompt", s]) == strip(trials["base", s])
+        assert strip(trials["peek-train", s]) == strip(trials["peek", s])
+        for m in ("base", "ours-noprompt", "peek", "peek-train", "ours"):
+            ups = trials[m, s].updates
+            assert [u["step"] for u in ups] == [0, 10]  # 20 steps, chunks of 10
+            assert ups[0]["hv"] == int(s == 8) and ups[0]["hv_valid"]  # seed 8 starts mismatched (h^v = 1)
+            if m != "ours":
+                assert all(u["hv_pred"] is None and u["kind"] is None and u["waypoint_error_px"] is None for u in ups)
+        ours = trials["ours", s].updates
+        assert all(u["hv_pred"] in (-1, 0, 1, 2) and u["kind"] in (0, 1, 2) for u in ours)
+        assert sum(u["hv_pred"] == u["hv"] for u in ours) == trials["ours", s].hv_correct_predictions
+        for u in ours:  # a reference exists only where a correction is due (h^v != h* = 0) and a prompt was drawn
+            if u["hv"] == 0 or u["kind"] == 0:
+                assert u["waypoint_error_px"] is None
+            else:
+                assert u["waypoint_error_px"] >= 0.0
+    data = json.loads(paths["json"].read_text())
+    assert data["split"] == "custom" and data["first_seed"] == 7 and data["n"] == 2
+    assert set(data["analysis"]) == {"ours"} and "recovery" in data["analysis"]["ours"]
+    with open(paths["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert all(r["split"] == "custom" and len(r["hv_true"].split()) == 2 for r in rows)
+    assert {r["hv_pred"] for r in rows if r["method"] == "base"} == {"- -"}
+    md = paths["markdown"].read_text()
+    assert "Does the VLM's h^v accuracy track success?" in md and "recover after a wrong h^v call" in md
 
 
 @pytest.mark.sim

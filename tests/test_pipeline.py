@@ -47,7 +47,7 @@ def test_presets_are_inlined_so_preset_edits_change_keys():
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_tiny_pipeline_end_to_end_then_cached_then_partial_rerun(tmp_path):
+def test_tiny_pipeline_end_to_end_deterministic_then_cached_then_partial_rerun(tmp_path):
     cwd = ROOT  # presets are relative to the repository root
     import os
 
@@ -76,6 +76,14 @@ def test_tiny_pipeline_end_to_end_then_cached_then_partial_rerun(tmp_path):
         # everything cached on a re-run
         again = run_pipeline(_tiny(), out_dir=out)
         assert all(o.skipped for o in again)
+        # determinism: the same config and seed, a second fresh run in another folder, the same results.json
+        # (one more tiny run instead of two: the first one is this test's)
+        twin = run_pipeline(_tiny(), out_dir=tmp_path / "twin")
+        assert not any(o.skipped for o in twin)
+        first, second = ((d / "results.json").read_text() for d in (out, tmp_path / "twin"))
+        assert json.loads(first)["split"] == "val" and json.loads(first)["first_seed"] == 100_000
+        assert first == second  # byte for byte (results.json holds no wall times; video paths are relative)
+        assert (out / "trials.csv").read_text() == (tmp_path / "twin" / "trials.csv").read_text()
         # a change to the evaluation re-runs only the evaluation
         third = run_pipeline(_tiny(**{"evaluate.videos": 0}), out_dir=out)
         assert [o.name for o in third if not o.skipped] == ["evaluate"]

@@ -478,7 +478,10 @@ class _Runner:
             if i < len(frames) and want[i] and frames[i] and video_dir:
                 chunk = getattr(method.vla, "chunk_size", 10) if method.vla is not None else 10
                 fps = cfg.video_fps or float(self.env.unwrapped.control_freq) / chunk
-                r.video = str(write_video(frames[i], Path(video_dir) / f"{spec.name}_seed{r.seed}.mp4", fps=fps))
+                path = write_video(frames[i], Path(video_dir) / f"{spec.name}_seed{r.seed}.mp4", fps=fps)
+                # relative to the evaluation folder: still right once a pipeline stage's partial folder is
+                # renamed into place, and the same in two runs of the same config (determinism check)
+                r.video = f"{Path(video_dir).name}/{path.name}"
             row = asdict(r)
             row["timing"] = {k: (round(v / len(batch), 4) if isinstance(v, float) else v) for k, v in asdict(tm).items()}
             if method.prompter is not None and method.spec.name in ("ours", "ours-gt"):

@@ -138,8 +138,8 @@ def all_ranges() -> list[tuple[str, int, int]]:
 
 
 def describe(kind: str, split: str, seed: int, n: int) -> dict:
-    """The split record every report carries."""
-    return {"split": split, "seed_kind": kind, "first_seed": int(seed), "last_seed": int(seed) + int(n) - 1,
+    """The split record every report carries; seeds outside the split's block (a unit test's) say 'custom'."""
+    return {"split": split if split_of(kind, seed, n) == split else "custom", "seed_kind": kind, "first_seed": int(seed), "last_seed": int(seed) + int(n) - 1,
             "n": int(n)}
 
 
