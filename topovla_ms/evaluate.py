@@ -206,7 +206,9 @@ class _Prompter:
         P = self.prompts
         u = env.unwrapped
         n = rgb.shape[0]
-        hv, valid = info["hv"].long().cpu().reshape(-1), info["hv_valid"].bool().cpu().reshape(-1)
+        labelled = "hv" in info  # the task envs always label; simulator-free stand-ins may not
+        hv = info["hv"].long().cpu().reshape(-1) if labelled else torch.zeros(n, dtype=torch.long)
+        valid = info["hv_valid"].bool().cpu().reshape(-1) if labelled else torch.zeros(n, dtype=torch.bool)
         h_star = torch.full((n,), int(u.h_star), dtype=torch.long)
         hv_hat: torch.Tensor | None = None
         waypoints: Sequence[torch.Tensor] | None = None
@@ -230,10 +232,11 @@ class _Prompter:
             self.kind_counts[torch.arange(len(kinds)), kinds] += 1
             shown = _draw_batch(P, rgb, waypoints, kinds)
         errors = (_reference_errors(env, hv, h_star, waypoints, rgb.shape[1:3])
-                  if self.spec.name == "ours" else [None] * n)
+                  if self.spec.name == "ours" and labelled else [None] * n)
+        self.updates += [[] for _ in range(n - len(self.updates))]  # a caller batching more images than envs
         for i in range(n):
             self.updates[i].append({
-                "step": int(self.step), "hv": int(hv[i]), "hv_valid": bool(valid[i]),
+                "step": int(self.step), "hv": int(hv[i]) if labelled else None, "hv_valid": bool(valid[i]),
                 "hv_pred": None if hv_hat is None else int(hv_hat[i]),
                 "kind": None if self.spec.name in ("base", "ours-noprompt", *PEEK_METHODS) else int(kinds[i]),
                 "waypoint_error_px": None if errors[i] is None else round(float(errors[i]), 2)})
@@ -413,7 +416,7 @@ def rollout(env: Any, method: _Method, seeds: Sequence[int], *, max_steps: int |
         mismatched_start=bool(hv0[i] != h_star), reached_h_star=bool(reached[i]), length=int(length[i]),
         hv_predictions=int(p.calls[i]) if p is not None else 0,
         hv_correct_predictions=int(p.hits[i]) if p is not None else 0,
-        updates=list(p.updates[i]) if p is not None else []) for i, seed in enumerate(seeds)]
+        h_star=h_star, updates=list(p.updates[i]) if p is not None else []) for i, seed in enumerate(seeds)]
     tm.total_s = time.perf_counter() - t_start
     return results, frames, tm
 

@@ -51,6 +51,7 @@ class TrialResult:
     hv_predictions: int = 0  # VLM h^v calls made
     hv_correct_predictions: int = 0  # of those, equal to the simulator's h^v
     video: str | None = None
+    h_star: int | None = None  # the task's target signature
     # one dict per policy update: step, hv (simulator), hv_valid, hv_pred (None: no h^v call), kind (prompt
     # kind drawn, None: the method draws none of ours), waypoint_error_px (None: no reference / no prompt)
     updates: list = field(default_factory=list)
@@ -145,7 +146,8 @@ def update_analysis(trials: Sequence[TrialResult], h_star: int | None = None) ->
       and their task success; `mismatched_wrong_then_h_star`: of mismatched starts with a wrong call, how
       many still reached h*.
     - `waypoint_error_px`: mean / median over the updates with a reference prompt.
-    `h_star`: the task's h* (default: the most frequent true h^v at the first update of nominal starts, else 0).
+    `h_star`: the task's h* (default: each trial's `h_star`; trials without one: the most frequent
+    valid h^v at the first update of nominal starts, else 0).
     """
     out: dict = {}
     by_method: dict[str, list[TrialResult]] = {}
@@ -157,8 +159,10 @@ def update_analysis(trials: Sequence[TrialResult], h_star: int | None = None) ->
             continue
         hs = h_star
         if hs is None:
-            firsts = [t.updates[0]["hv"] for t in ts if t.updates and not t.mismatched_start]
-            hs = max(set(firsts), key=firsts.count) if firsts else 0
+            known = {t.h_star for t in ts if t.h_star is not None}
+            firsts = [t.updates[0]["hv"] for t in ts if t.updates and not t.mismatched_start
+                      and t.updates[0].get("hv") is not None]
+            hs = known.pop() if len(known) == 1 else (max(set(firsts), key=firsts.count) if firsts else 0)
         acc = []
         for t in called:
             scored = [u for u in t.updates if u.get("hv_pred") is not None and u.get("hv_valid", True)]

@@ -3,9 +3,10 @@ and its waypoint error on held-out prompted frames.
 
 Two halves:
 
-- `sample_configurations` resets the task env with *held-out* seeds (from `HELDOUT_SEED`, far from the
-  collection (0+), augmentation (10,000+) and evaluation (100,000+) seeds), optionally drives the arms a
-  few oracle steps (with action noise) and random steps so that states are not only initial ones, and
+- `sample_configurations` resets the task env with *held-out* seeds (the `eval_vlm` split blocks of
+  `topovla_ms.splits`, disjoint from collection, augmentation and evaluation seeds), drives the arms to
+  the state a Table II set asks for (`mode`: a few noisy oracle and random steps, a subgoal of an oracle
+  rollout, near an h^v change, or pi_base's closed loop; see `SET_DEFAULTS`), and
   stores one short episode per configuration in the dataset format: observation 0 is the configuration
   (rendered once, labelled with the simulator's `info["hv"]` / `hv_valid`), the single action is the
   oracle's clean next action. The folder is a normal dataset (inspectable, replayable, cached: a rerun
