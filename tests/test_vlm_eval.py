@@ -163,6 +163,12 @@ def test_cli_and_bad_inputs(synthetic_dirs, tmp_path):
     saved = json.loads((tmp_path / "o" / "vlm_eval.json").read_text())
     assert saved["frames"] == len(list(iter_frames(synthetic_dirs))) and saved["waypoints"]["chained"]["frames"] > 0
     assert (tmp_path / "o" / "vlm_eval.md").is_file() and (tmp_path / "o" / "confusion.png").is_file()
+    assert "split" not in saved  # only --task configurations come from a split's block
+    # a mislabelled split fails before any env is built (exit code 2, the CLI's error path)
+    for bad in (["--split", "test", "--seed", "500000"], ["--seed", "2500000"]):
+        assert main(["eval-vlm", "--vlm", str(tmp_path / "vlm"), "--task", "box_pickup", "--configurations", "3",
+                     "--out", str(tmp_path / "bad"), *bad]) == 2
+    assert not (tmp_path / "bad" / "configs").exists()
 
 
 @pytest.mark.parametrize("preset", ["configs/quickstart.yaml", "configs/pipeline/cable_threading.yaml",

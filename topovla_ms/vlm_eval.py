@@ -658,8 +658,6 @@ def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = 
     `out/<set>/configs` from its own seed sub-block (`splits.first_seed("eval_vlm", split, set)`) and scored
     per class. The reset set's outputs stay in `out/` (vlm_eval.json/md, confusion.png); each other set's in
     `out/<set>/`; all of them in `out/table2.json` and `out/table2.md`. Returns the table2 dict."""
-    from topovla_ms import splits
-
     out = Path(out)
     results: dict[str, dict] = {}
     envs: dict[str, Any] = {}  # sets with the same env settings share one env (building one costs ~30 s)
@@ -690,13 +688,18 @@ def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = 
 def _run_plan(plan, vlm, task, out, split, data, batch_size, policy, label, progress, env_factory, results) -> None:
     from topovla_ms import splits
 
-    for name, cfg in plan.items():
+    jobs = []
+    for name, cfg in plan.items():  # every set's seeds are checked before anything is sampled
         cfg = dict(cfg)
         n = int(cfg.pop("configurations", 100))
-        seed = int(cfg.pop("seed", splits.first_seed("eval_vlm", split, name)))
+        first = splits.first_seed("eval_vlm", split, name)
+        seed = int(cfg.pop("seed", first))
         splits.check_seeds("eval_vlm", split, seed, n)
-        if seed + n > splits.first_seed("eval_vlm", split, name) + splits.VLM_SET_WIDTH and split == "test":
-            raise ValueError(f"eval_vlm set {name!r}: {n} configurations overflow the set's seed sub-block")
+        if first <= seed < first + splits.VLM_SET_WIDTH and seed + n > first + splits.VLM_SET_WIDTH:
+            raise ValueError(f"eval_vlm set {name!r}: {n} configurations from {seed} overflow the set's seed "
+                             f"sub-block (at most {splits.VLM_SET_WIDTH} per set)")
+        jobs.append((name, cfg, n, seed))
+    for name, cfg, n, seed in jobs:
         cfg.setdefault("mismatch_prob", default_mismatch_prob(task))
         folder = out / "configs" if name == "reset" else out / name / "configs"
         configs = sample_configurations(task, n, seed, out=folder, progress=progress, env_factory=env_factory,
