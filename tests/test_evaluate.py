@@ -116,7 +116,7 @@ def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
 
 
 @pytest.mark.sim
-def test_noprompt_and_peek_train_rollouts_and_the_per_update_log(ckpts, tmp_path):
+def test_noprompt_and_peek_train_rollouts_and_the_per_update_log(ckpts, tmp_path, monkeypatch):
     """ours-noprompt is ours' VLA on raw images (same checkpoint as base here: identical trials), peek-train is
     PEEK with other checkpoints (the same here: identical to peek); every update is logged."""
     methods = [MethodSpec("base", vla=ckpts["vla"]), MethodSpec("ours-noprompt", vla=ckpts["vla"]),
@@ -152,6 +152,12 @@ def test_noprompt_and_peek_train_rollouts_and_the_per_update_log(ckpts, tmp_path
     assert {r["hv_pred"] for r in rows if r["method"] == "base"} == {"- -"}
     md = paths["markdown"].read_text()
     assert "Does the VLM's h^v accuracy track success?" in md and "recover after a wrong h^v call" in md
+    # the reference-prompt errors are read-only: without them ours' rollouts are the same
+    monkeypatch.setattr(ev, "_reference_errors", lambda env, hv, h_star, wp, hw: [None] * len(wp))
+    again = {t.seed: t for t in load_trials(evaluate(small(), methods[-1:], tmp_path / "b", progress=False)["json"])}
+    for s in (7, 8):
+        assert strip(again[s]) == strip(trials["ours", s])
+        assert [{**u, "waypoint_error_px": None} for u in trials["ours", s].updates] == again[s].updates
 
 
 @pytest.mark.sim

@@ -170,7 +170,7 @@ def episode_horizon(env: Any, max_steps: int | None = None) -> int:
 
 class _Prompter:
     """Turns an observation into the image the method's VLA sees, counts the VLM's h^v hits and logs every
-    policy update (`updates[i]`: one dict per update of env `i`, see `UPDATE_FIELDS`)."""
+    policy update (`updates[i]`: one dict per update of env `i`, fields as `report.TrialResult.updates`)."""
 
     def __init__(self, spec: MethodSpec, env: Any, gt_config: dict | None = None):
         from topovla_ms import prompts
