@@ -265,9 +265,9 @@ def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoint
 
     out: list[float | None] = [None] * len(waypoints)
     due = [i for i in range(len(waypoints)) if int(hv[i]) != int(h_star[i]) and len(waypoints[i])]
-    if not due:
-        return out
     u = env.unwrapped
+    if not due or not (hasattr(u, "ee_poses") and hasattr(u, "scene_camera_params")):
+        return out  # nothing due, or no privileged geometry (a simulator-free stand-in env)
     arm = TASK_DEFAULTS[task_name_of(env)]["active_arm"]
     tracker = make_oracle(env)
     tracker.reset(env)
