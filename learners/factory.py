@@ -78,9 +78,15 @@ def spec(name: str) -> PolicySpec:
 
 def make_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any:
     """The config dataclass of ``name`` with ``overrides`` applied (unknown keys are an error)."""
+    import dataclasses
+
+    from topovla_ms.config import check_fields
+
     cls = _resolve(spec(name).config)
     d = dict(overrides or {})
     d.pop("type", None)
+    if dataclasses.is_dataclass(cls):  # unknown keys and wrong types name `model.<key>` and the expected type
+        d = check_fields(cls, d, "model")
     return cls.from_dict(d) if hasattr(cls, "from_dict") else cls(**d)
 
 

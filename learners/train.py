@@ -80,11 +80,11 @@ class TrainConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys: {sorted(unknown)}")
-        return cls(**dict(d))
+    def from_dict(cls, d: Mapping[str, Any], where: str = "train") -> TrainConfig:
+        """Unknown keys and wrong types are a ConfigError naming ``train.<key>`` and the expected type."""
+        from topovla_ms.config import build
+
+        return build(cls, d, where)
 
 
 @dataclass
@@ -259,6 +259,45 @@ def _prune(ckpt_dir: Path, keep: int) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def holds_run(output_dir: str | Path) -> bool:
+    """Whether ``output_dir`` already holds (part of) a training run: checkpoints or logged metrics."""
+    out = Path(output_dir)
+    ckpts = out / "checkpoints"
+    return (out / METRICS_FILE).is_file() or (ckpts.is_dir() and any(ckpts.iterdir()))
+
+
+def claim_output_dir(output_dir: str | Path, *, resume: bool, overwrite: bool) -> None:
+    """A fresh run never silently replaces an existing one: ``resume`` continues it, ``overwrite`` deletes
+    its checkpoints and metrics first; otherwise a ValueError names the folder and the two flags."""
+    out = Path(output_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"training output {out} exists and is not a folder")
+    if resume and overwrite:
+        raise ValueError("pass either --resume (continue the run) or --overwrite (replace it), not both")
+    if resume or not holds_run(out):
+        return
+    if not overwrite:
+        raise ValueError(f"{out} already holds a training run; pass --resume to continue it or --overwrite to replace it")
+    shutil.rmtree(out / "checkpoints", ignore_errors=True)
+    for name in (METRICS_FILE, PLOT_FILE):
+        (out / name).unlink(missing_ok=True)
+
+
+def read_metrics(metrics_file: str | Path) -> list[dict]:
+    """The rows of ``metrics.jsonl``; a torn line (a kill in mid-write, only ever the last one) is skipped."""
+    rows = []
+    for line in Path(metrics_file).read_text(errors="replace").splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int):
+            rows.append(row)
+    return rows
+
+
 def find_resume_checkpoint(output_dir: str | Path) -> Path | None:
     latest = Path(output_dir) / "checkpoints" / LATEST_FILE
     return resolve_checkpoint(latest.parent) if latest.is_file() else None
@@ -272,7 +311,7 @@ def plot_loss_curve(metrics_file: str | Path, png: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in Path(metrics_file).read_text().splitlines() if line.strip()]
+    rows = read_metrics(metrics_file)
     train_rows = [r for r in rows if "loss" in r]
     eval_rows = [r for r in rows if any(k.startswith("eval/") for k in r)]
     n_plots = 2 if eval_rows else 1
@@ -381,7 +420,7 @@ def train(
         else:
             torch.manual_seed(cfg.seed + info.rank + 1000003 * step)
         if info.is_main and metrics_file.is_file():  # drop lines logged after that checkpoint
-            kept = [l for l in metrics_file.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
+            kept = [json.dumps(r) for r in read_metrics(metrics_file) if r["step"] <= step]
             metrics_file.write_text("".join(k + "\n" for k in kept))
     elif info.is_main and metrics_file.is_file():
         metrics_file.unlink()
@@ -486,7 +525,12 @@ def load_run_config(path: str | Path | None, sets: Iterable[str] = ()) -> dict[s
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"config file does not exist: {p}")
-        loaded = yaml.safe_load(p.read_text()) or {}
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"{p}: invalid YAML: {e}") from None
+        if loaded is None:
+            raise ValueError(f"{p}: the config file is empty")
         if not isinstance(loaded, dict):
             raise ValueError(f"{p}: a run config must be a mapping, got {type(loaded).__name__}")
         cfg = loaded
@@ -502,7 +546,30 @@ def load_run_config(path: str | Path | None, sets: Iterable[str] = ()) -> dict[s
             node = node[part]
             if not isinstance(node, dict):
                 raise ValueError(f"override {item!r}: {part!r} is not a section")
-        node[leaf] = yaml.safe_load(value)
+        try:
+            node[leaf] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            node[leaf] = value  # not YAML: the string itself (its type is checked with the section)
     for section in ("model", "train", "data"):
-        cfg.setdefault(section, {})
+        if cfg.get(section) is None:
+            cfg[section] = {}
+    check_run_sections(cfg, where=str(path) if path is not None else "run config")
     return cfg
+
+
+RUN_SECTIONS = ("policy", "model", "train", "data")
+
+
+def check_run_sections(run: Mapping[str, Any], where: str = "run config") -> None:
+    """A run config has only ``policy`` (a name) and the ``model`` / ``train`` / ``data`` mappings: a
+    misspelt section (``trian:``) is an error, not a silent default run."""
+    from topovla_ms.config import ConfigError
+
+    unknown = sorted(set(run) - set(RUN_SECTIONS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown top-level section(s) {unknown}; valid: {list(RUN_SECTIONS)}")
+    if "policy" in run and not isinstance(run["policy"], str):
+        raise ConfigError(f"{where}: policy: expected a string (a policy name), got {run['policy']!r}")
+    for section in ("model", "train", "data"):
+        if not isinstance(run.get(section, {}), Mapping):
+            raise ConfigError(f"{where}: {section}: expected a mapping, got {run[section]!r}")

@@ -29,7 +29,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import torch
 from mani_skill.utils import gym_utils
@@ -116,6 +116,16 @@ class AugmentCounts:
     continuations: int = 0
     continuations_failed: int = 0
     correction_seconds: list[float] = field(default_factory=list)
+
+    @classmethod
+    def merged(cls, parts: list[Mapping[str, Any]]) -> AugmentCounts:
+        """The sum of per-instance counts (as saved in augment_progress.json)."""
+        total = cls()
+        for part in parts:
+            for k, v in part.items():
+                if k in cls.__dataclass_fields__:
+                    setattr(total, k, getattr(total, k) + (list(v) if isinstance(v, list) else v))
+        return total
 
     def summary(self) -> dict[str, Any]:
         d = {k: v for k, v in to_dict(self).items() if k != "correction_seconds"}
@@ -475,18 +485,39 @@ def _progress_path(out: str | Path) -> Path:
     return Path(out) / "augment_progress.json"
 
 
+def _read_progress(path: Path) -> dict:
+    """augment_progress.json: `done` (finished instances) and `instances` (each one's counts). A missing,
+    torn or old-format file (totals only) counts no instance as finished: they are redone."""
+    try:
+        data = json.loads(path.read_text())
+        if isinstance(data.get("done"), list) and isinstance(data.get("instances"), dict):
+            return {"done": [int(i) for i in data["done"] if str(i) in data["instances"]],
+                    "instances": data["instances"]}
+    except (OSError, ValueError, AttributeError):
+        pass
+    return {"done": [], "instances": {}}
+
+
 def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], Any] = make_env) -> dict:
     """Algorithm 1 over `cfg.episodes` task instances; resumable per instance. Returns the counts."""
     from tqdm import tqdm
 
     from topovla_ms.data.format import DatasetWriter
 
+    from topovla_ms.data.format import atomic_write_json
+
     key = {k: v for k, v in to_dict(cfg).items() if k not in _NOT_IN_KEY}
     writer = DatasetWriter(cfg.out, key, resume=cfg.resume)
     prog_file = _progress_path(cfg.out)
-    progress = json.loads(prog_file.read_text()) if prog_file.exists() else {"done": [], "counts": {}}
-    done = set(progress["done"]) | {r.info.get("instance") for r in writer.records.values() if "instance" in r.info}
-    counts = AugmentCounts(**{k: v for k, v in progress.get("counts", {}).items() if k in AugmentCounts.__dataclass_fields__})
+    progress = _read_progress(prog_file) if cfg.resume else {"done": [], "instances": {}}
+    # The saved unit is the instance: it is finished once its line in augment_progress.json is written.
+    # Episodes of an unfinished instance (a kill in mid-instance) and all episodes of an instance whose
+    # files failed the resume check are dropped, and the instance is redone from its seed.
+    done = set(progress["done"]) - {rec.info.get("instance") for rec, _ in writer.redone.values()}
+    writer.discard([idx for idx, r in writer.records.items() if r.info.get("instance") not in done])
+    progress = {"done": sorted(done), "instances": {k: v for k, v in progress["instances"].items() if int(k) in done}}
+    atomic_write_json(prog_file, progress)
+    counts = AugmentCounts.merged(list(progress["instances"].values()))
     todo = [i for i in range(cfg.episodes) if i not in done]
     if not todo:
         return {**counts.summary(), "stored": len(writer.records)}
@@ -498,13 +529,12 @@ def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], An
         base = BasePolicy(cfg, env, gen)
         for i in tqdm(todo, desc=f"augment {cfg.task}", unit="inst", disable=not cfg.progress, dynamic_ncols=True):
             gen.manual_seed(cfg.seed * 7919 + i)
-            _run_instance(env, cfg, base, i, writer, counts, gen)
-            counts.instances += 1
+            own = AugmentCounts(instances=1)
+            _run_instance(env, cfg, base, i, writer, own, gen)
             progress["done"] = sorted(set(progress["done"]) | {i})
-            progress["counts"] = to_dict(counts)
-            from topovla_ms.data.format import atomic_write_json
-
-            atomic_write_json(prog_file, progress)
+            progress["instances"][str(i)] = to_dict(own)
+            atomic_write_json(prog_file, progress)  # the instance is finished only from here on
+            counts = AugmentCounts.merged(list(progress["instances"].values()))
     finally:
         env.close()
         torch.set_num_threads(threads)

@@ -54,9 +54,24 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        print(f"topovla {args.command}: error: {e}", file=sys.stderr)
+    except (FileNotFoundError, ValueError, KeyError) as e:  # bad input: a config, a flag, a missing file
+        print(f"topovla {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 2
+    except OSError as e:  # the machine said no: permissions, a file where a folder should be, a full disk
+        print(f"topovla {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return 1
+
+
+def one_line(e: BaseException) -> str:
+    """An expected error as one line that names the path it is about (OSError's `filename`)."""
+    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+        where = f"{e.filename}" + (f" -> {e.filename2}" if e.filename2 else "")
+        text = f"{where}: {e.strerror}"
+    elif isinstance(e, KeyError) and len(e.args) == 1 and isinstance(e.args[0], str):
+        text = e.args[0]
+    else:
+        text = str(e) or type(e).__name__
+    return text.strip()
 
 
 if __name__ == "__main__":

@@ -117,6 +117,8 @@ def collect(
     from topovla_ms.data.recorder import record_oracle_episode
 
     writer = DatasetWriter(cfg.out, dataset_key(cfg), resume=cfg.resume)
+    for i, (rec, why) in sorted(writer.redone.items()):
+        print(f"collect: episode {i} ({rec.file}) failed its resume check ({why}); redoing it", file=sys.stderr)
     todo = [i for i in range(cfg.episodes) if i not in writer.done_indices]
     skipped = cfg.episodes - len(todo)
     rows: list[dict] = []

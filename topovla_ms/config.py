@@ -113,6 +113,27 @@ def _build(cls: type[T], data: Mapping[str, Any], where: str) -> T:
         raise ConfigError(f"{where or cls.__name__}: {e}") from None
 
 
+def build(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
+    """`cls(**data)` with every key checked (unknown keys and wrong types raise ConfigError naming
+    `where.key` and the expected type)."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    return _build(cls, data, where)
+
+
+def check_fields(cls: type, data: Mapping[str, Any], where: str = "") -> dict[str, Any]:
+    """`data` with each key checked against dataclass `cls`'s fields and converted to its annotated type,
+    without constructing `cls` (for classes with their own `from_dict`)."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - fields)
+    if unknown:
+        raise ConfigError(f"{where or cls.__name__}: unknown key(s) {unknown}; valid keys: {sorted(fields)}")
+    return {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+
+
 def _set_path(tree: dict, dotted: str, value: Any) -> None:
     keys = dotted.split(".")
     node = tree
@@ -187,8 +208,8 @@ def load_config(
             loaded = yaml.safe_load(path.read_text())
         except yaml.YAMLError as e:
             raise ConfigError(f"{path}: invalid YAML: {e}") from None
-        if loaded is None:
-            loaded = {}
+        if loaded is None:  # an empty file is a mistake (a wrong path, a truncated copy), not "all defaults"
+            raise ConfigError(f"{path}: the config file is empty")
         if not isinstance(loaded, Mapping):
             raise ConfigError(f"{path}: the top level must be a mapping, got {type(loaded).__name__}")
         data = dict(loaded)
@@ -197,6 +218,8 @@ def load_config(
     try:
         return _build(cls, data, "")
     except ConfigError as e:
+        if source == "<dict>":
+            raise
         raise ConfigError(f"{source}: {e}") from None
 
 

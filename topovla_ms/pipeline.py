@@ -46,9 +46,11 @@ def _read_yaml(path: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"config file {path} does not exist")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise ValueError(f"{path} is not valid YAML: {e}") from e
+    if data is None:  # an empty file is a mistake (a wrong path, a truncated copy), not "nothing to do"
+        raise ValueError(f"{path}: the config file is empty")
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a mapping at the top level")
     return data
@@ -296,15 +298,75 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
     return stages
 
 
+_VALIDATE_DIR = "<checked before the run>"  # stand-in for paths only known when a stage runs
+METHODS = ("base", "peek", "ours", "ours-gt", "oracle")
+
+
+def validate_stages(stages: list[Stage]) -> None:
+    """Check every stage's whole section before any stage runs, so a typo in a late section
+    (``evaluate.trails``) stops the run at once instead of after hours of earlier stages."""
+    from topovla_ms.config import load_config
+
+    if not stages:
+        raise ValueError("the pipeline config has no stage section; nothing to run "
+                         f"(stages: {', '.join(STAGE_NAMES)})")
+    for stage in stages:
+        s = copy.deepcopy(dict(stage.section))
+        try:
+            if stage.name == "collect":
+                from topovla_ms.collect import CollectConfig
+
+                load_config(CollectConfig, {**s, "out": _VALIDATE_DIR, "resume": True})
+            elif stage.name == "augment":
+                from topovla_ms.augment import AugmentConfig
+
+                load_config(AugmentConfig, {**s, "out": _VALIDATE_DIR, "resume": True, "policy": "oracle"})
+            elif stage.name in ("train_base", "train_vla", "train_peek_vla", "train_vlm", "train_peek_vlm"):
+                hv_cfg = s.pop("hv_configurations", None)
+                if hv_cfg:
+                    unknown = set(hv_cfg) - HV_CONFIG_KEYS
+                    if unknown:
+                        raise ValueError(f"hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}")
+                s.setdefault("data", {})["dirs"] = [_VALIDATE_DIR]
+                s.setdefault("train", {})["output_dir"] = _VALIDATE_DIR
+                if stage.name in ("train_vlm", "train_peek_vlm"):
+                    from topovla_ms.train_vlm import check_run
+                else:
+                    from topovla_ms.train_vla import check_run
+                check_run(s, where="section")
+            elif stage.name == "eval_vlm":
+                from topovla_ms.vlm_eval import EVAL_VLM_KEYS
+
+                unknown = set(s) - EVAL_VLM_KEYS
+                if unknown or "task" not in s:
+                    raise ValueError(f"needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
+            elif stage.name == "evaluate":
+                from topovla_ms.evaluate import EvalConfig
+
+                methods = s.pop("methods", ["base", "peek", "ours"])
+                bad = [m for m in methods if m not in METHODS] if isinstance(methods, list) else [methods]
+                if bad:
+                    raise ValueError(f"methods: unknown method(s) {bad}; known: {list(METHODS)}")
+                load_config(EvalConfig, s)
+        except (ValueError, KeyError, TypeError) as e:
+            msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+            raise ValueError(f"pipeline section {stage.name!r}: {msg}") from None
+
+
 def run_pipeline(config: str | Path | Mapping[str, Any], *, out_dir: str | Path | None = None,
                  only: list[str] | None = None, force: list[str] = (), jobs: int | None = None) -> list[StageOutcome]:
     """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1)."""
     cfg = resolve_config(config)
+    stages = build_stages(cfg)
+    validate_stages(stages)  # the whole config, before anything runs or is written
+    jobs = cfg.get("jobs", 1) if jobs is None else jobs
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     root = Path(out_dir or cfg["out_dir"])
     root.mkdir(parents=True, exist_ok=True)
     (root / "pipeline_config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     t0 = time.time()
-    outcomes = run_stages(build_stages(cfg), root, only=only, force=force, jobs=int(jobs or cfg.get("jobs", 1)))
+    outcomes = run_stages(stages, root, only=only, force=force, jobs=jobs)
     report = root / "evaluate" / "report.md"
     if report.is_file():
         shutil.copy(report, root / "report.md")

@@ -16,7 +16,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from topovla_ms.learners.train import TrainConfig, TrainResult, find_resume_checkpoint, load_run_config, train
+from topovla_ms.learners.train import (TrainConfig, TrainResult, check_run_sections, claim_output_dir,
+                                       find_resume_checkpoint, load_run_config, train)
 
 # the repository's preset (an editable install), so the command works from any directory
 DEFAULT_CONFIG = str(Path(__file__).resolve().parents[1] / "configs" / "vla" / "quickstart.yaml")
@@ -29,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--output", help="output folder (override train.output_dir)")
     p.add_argument("--steps", type=int, help="override train.steps")
     p.add_argument("--resume", action="store_true", help="continue from the output folder's latest checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in the output folder")
     p.add_argument("--init-from", help="fine-tune from this checkpoint (fresh optimizer and schedule)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
@@ -119,19 +121,36 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     return sampler, processor, described
 
 
-def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None) -> TrainResult:
-    """Train the VLA described by a run config (see `load_run_config`)."""
-    from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
-    from topovla_ms.learners.factory import make_config, make_model, spec
+def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, TrainConfig]:
+    """Validate a whole VLA run config without touching data or disk: sections, policy, data keys, the
+    train section's and (unless fine-tuning) the model section's keys and types. -> (policy, TrainConfig)."""
+    from topovla_ms.learners.factory import make_config, spec
 
+    check_run_sections(run, where)
     policy = run.get("policy", "native_vla")
     if spec(policy).kind != "vla":
         raise ValueError(f"policy {policy!r} is not a VLA")
     if policy != "native_vla":
         raise ValueError(f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
                          "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vla")
-    check_data_section(run["data"])
-    train_cfg = TrainConfig.from_dict(run["train"])
+    data = run.get("data") or {}
+    check_data_section(data)
+    if not data.get("dirs") and not data.get("lerobot"):
+        raise ValueError("no training data: give --data dataset folders and/or --lerobot LeRobot folders")
+    train_cfg = TrainConfig.from_dict(run.get("train") or {})
+    make_config(policy, run.get("model") or {})
+    return policy, train_cfg
+
+
+def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None,
+              overwrite: bool = False) -> TrainResult:
+    """Train the VLA described by a run config (see `load_run_config`). An output folder that already
+    holds a run is refused unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
+    from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
+    from topovla_ms.learners.factory import make_config, make_model
+
+    policy, train_cfg = check_run(run)
+    claim_output_dir(train_cfg.output_dir, resume=resume, overwrite=overwrite)
     stats_from = None
     if init_from is not None:
         stats_from = resolve_checkpoint(init_from)
@@ -165,7 +184,7 @@ def apply_cli(run: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     cfg = apply_cli(load_run_config(args.config, args.set), args)
-    res = train_vla(cfg, resume=args.resume, init_from=args.init_from)
+    res = train_vla(cfg, resume=args.resume, init_from=args.init_from, overwrite=args.overwrite)
     if res.checkpoint is not None:
         print(f"trained to step {res.step}, last loss {res.last_loss:.4f}; checkpoint: {res.checkpoint}")
     return 0

@@ -21,7 +21,8 @@ from typing import Any
 
 import torch
 
-from topovla_ms.learners.train import TrainConfig, TrainResult, find_resume_checkpoint, load_run_config, train
+from topovla_ms.learners.train import (TrainConfig, TrainResult, check_run_sections, claim_output_dir,
+                                       find_resume_checkpoint, load_run_config, train)
 
 # the repository's preset (an editable install), so the command works from any directory
 DEFAULT_CONFIG = str(Path(__file__).resolve().parents[1] / "configs" / "vlm" / "quickstart.yaml")
@@ -36,6 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--output", help="output folder (override train.output_dir)")
     p.add_argument("--steps", type=int, help="override train.steps")
     p.add_argument("--resume", action="store_true", help="continue from the output folder's latest checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in the output folder")
     p.add_argument("--init-from", help="fine-tune from this checkpoint (fresh optimizer and schedule)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
@@ -199,10 +201,14 @@ def _index_of(items: list[str], item: str) -> int:
     return items.index(item)
 
 
-def train_vlm(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None) -> TrainResult:
-    from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
-    from topovla_ms.learners.factory import make_config, make_model, spec
+def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, dict, TrainConfig]:
+    """Validate a whole VLM run config without touching data or disk. -> (policy, run, TrainConfig), with
+    the run's data section completed for the PEEK VLM."""
+    from topovla_ms.learners.factory import make_config, spec
 
+    check_run_sections(run, where)
+    run = {**run, "data": dict(run.get("data") or {}), "model": dict(run.get("model") or {}),
+           "train": dict(run.get("train") or {})}
     policy = run.get("policy", "native_vlm")
     targets = run["data"].get("targets")
     if policy == "native_peek_vlm" and targets is None:  # the PEEK VLM trains on PEEK targets
@@ -218,6 +224,19 @@ def train_vlm(run: Mapping[str, Any], *, resume: bool = False, init_from: str | 
                          "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vlm")
     check_data_section(run["data"])
     train_cfg = TrainConfig.from_dict(run["train"])
+    make_config(policy, run["model"])
+    return policy, run, train_cfg
+
+
+def train_vlm(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None,
+              overwrite: bool = False) -> TrainResult:
+    """Train the VLM described by a run config. An output folder that already holds a run is refused
+    unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
+    from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
+    from topovla_ms.learners.factory import make_config, make_model
+
+    policy, run, train_cfg = check_run(run)
+    claim_output_dir(train_cfg.output_dir, resume=resume, overwrite=overwrite)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if train_cfg.batch_size % world:
         raise ValueError(f"train.batch_size {train_cfg.batch_size} not divisible by {world} ranks")
@@ -253,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
         cfg["train"]["output_dir"] = args.output
     if args.steps is not None:
         cfg["train"]["steps"] = args.steps
-    res = train_vlm(cfg, resume=args.resume, init_from=args.init_from)
+    res = train_vlm(cfg, resume=args.resume, init_from=args.init_from, overwrite=args.overwrite)
     if res.checkpoint is not None:
         print(f"trained to step {res.step}, last loss {res.last_loss:.4f}; checkpoint: {res.checkpoint}")
     return 0

@@ -23,7 +23,6 @@ travel as non-observation columns (`hv`, `h_star`, `waypoints`, `waypoints_len`,
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -268,19 +267,24 @@ def export_lerobot(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from topovla_ms.outdir import check_not_overlapping, staged_output
+
     cfg = cfg or LeRobotExportConfig()
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        if not cfg.overwrite:
-            raise ValueError(f"{out} is not empty; choose a new folder or set overwrite")
-        shutil.rmtree(out)
+    final = Path(out)
     dirs = [Path(data_dirs)] if isinstance(data_dirs, (str, Path)) else [Path(d) for d in data_dirs]
+    check_not_overlapping(final, dirs)  # before reading anything: --out must never be (part of) the input
     selected: list[tuple[Dataset, EpisodeRecord]] = []
     for d in dirs:
         ds = Dataset(d)
         selected += [(ds, r) for r in ds.stored(success_only=cfg.success_only, sources=cfg.sources)]
     if not selected:
         raise ValueError(f"no stored episodes to export in {[str(d) for d in dirs]}")
+    # written into a temporary sibling and swapped in at the end: a failed export leaves the old --out as it was
+    with staged_output(final, overwrite=cfg.overwrite, inputs=dirs) as out:
+        return _write_lerobot(selected, out, cfg, prompt_fn, pa, pq)
+
+
+def _write_lerobot(selected, out: Path, cfg: LeRobotExportConfig, prompt_fn, pa, pq) -> dict:
     (out / "meta").mkdir(parents=True, exist_ok=True)
     v3 = cfg.version == "v3.0"
 

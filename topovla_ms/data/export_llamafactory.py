@@ -18,7 +18,6 @@ is asked (`hv_question`, `waypoint_question`), so training and inference prompts
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -90,18 +89,27 @@ def export_llamafactory(
     questions: tuple[Callable[[str], str], Callable[[str, int, int], str]] | None = None,
 ) -> dict:
     """Write both example files, their images and `dataset_info.json`; returns example counts."""
+    from topovla_ms.data.format import Dataset
+    from topovla_ms.outdir import check_not_overlapping, staged_output
+
+    cfg = cfg or LlamaFactoryExportConfig()
+    hv_q, wp_q = questions or default_questions()
+
+    final = Path(out)
+    dirs = [Path(data_dirs)] if isinstance(data_dirs, (str, Path)) else [Path(d) for d in data_dirs]
+    check_not_overlapping(final, dirs)  # before reading anything: --out must never be (part of) the input
+    for d in dirs:
+        Dataset(d)  # every input opens before the output is touched
+    # written into a temporary sibling and swapped in at the end: a failed export leaves the old --out as it was
+    with staged_output(final, overwrite=cfg.overwrite, inputs=dirs) as out:
+        return _write_llamafactory(dirs, out, cfg, hv_q, wp_q)
+
+
+def _write_llamafactory(dirs: list[Path], out: Path, cfg: LlamaFactoryExportConfig, hv_q, wp_q) -> dict:
     import cv2
 
     from topovla_ms.prompts import format_hv, format_waypoints
 
-    cfg = cfg or LlamaFactoryExportConfig()
-    hv_q, wp_q = questions or default_questions()
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        if not cfg.overwrite:
-            raise ValueError(f"{out} is not empty; choose a new folder or set overwrite")
-        shutil.rmtree(out)
-    dirs = [Path(data_dirs)] if isinstance(data_dirs, (str, Path)) else [Path(d) for d in data_dirs]
     tags = {}
     for i, d in enumerate(dirs):  # a short, unique folder per input dataset
         tag = d.resolve().name or f"d{i}"

@@ -470,18 +470,22 @@ class DatasetWriter:
         self.root = Path(root)
         self.config = _jsonable(dict(config or {}))
         self.records: dict[int, EpisodeRecord] = {}
+        if self.root.exists() and not self.root.is_dir():
+            raise ValueError(f"dataset folder {self.root} exists and is not a folder")
+        # resume: listed episodes whose files failed the check (they are redone) -> (record, what is wrong)
+        self.redone: dict[int, tuple[EpisodeRecord, str]] = {}
         with _manifest_lock(self.root):
             if (self.root / MANIFEST).exists():
                 if not resume:
                     raise ValueError(f"{self.root} already holds a dataset ({MANIFEST}); pass --resume or use a new folder")
-                self._merge_from_disk()
+                self._merge_from_disk(verify=True)
             elif any(self.root.glob("ep_*.h5")):
                 raise ValueError(f"{self.root} holds episode files but no {MANIFEST}; refusing to mix datasets")
             for stale in self.root.glob(f"*{TMP_SUFFIX}"):  # left by a killed writer (none is mid-write: locked)
                 stale.unlink()
             self._save()
 
-    def _merge_from_disk(self) -> None:
+    def _merge_from_disk(self, *, verify: bool = False) -> None:
         manifest = self.root / MANIFEST
         if not manifest.exists():
             return
@@ -501,6 +505,11 @@ class DatasetWriter:
                 continue
             if rec.file is not None and not (self.root / rec.file).is_file():
                 continue  # listed but lost: it will be redone
+            if verify and rec.file is not None:  # resume trusts no file it has not opened
+                problem = verify_episode(self.root / rec.file, rec.length)
+                if problem is not None:
+                    self.redone[rec.index] = (rec, problem)
+                    continue  # torn or truncated: it will be redone
             self.records[rec.index] = rec
 
     @property
@@ -535,6 +544,20 @@ class DatasetWriter:
             self._save()
         return record
 
+    def discard(self, indices) -> None:
+        """Drop episodes from the manifest, then delete their files (work a resumed run redoes)."""
+        indices = sorted(set(int(i) for i in indices))
+        if not indices:
+            return
+        with _manifest_lock(self.root):
+            self._merge_from_disk()
+            dropped = [self.records.pop(i) for i in indices if i in self.records]
+            self._save()
+            for rec in dropped:
+                if rec.file is not None:
+                    (self.root / rec.file).unlink(missing_ok=True)
+                    (self.root / rec.file).with_suffix(".json").unlink(missing_ok=True)
+
     def _save(self) -> None:
         atomic_write_json(
             self.root / MANIFEST,
@@ -545,6 +568,23 @@ class DatasetWriter:
                 "episodes": [vars(self.records[i]) for i in sorted(self.records)],
             },
         )
+
+
+def verify_episode(path: str | Path, length: int | None = None) -> str | None:
+    """Cheap check of a stored episode: both files open, the arrays are complete and `length` (the
+    manifest's) matches. None when fine, else what is wrong."""
+    try:
+        ep = read_episode(path, load_rgb=False, load_env_states=False)
+        with h5py.File(path, "r") as f:
+            rgb = f["traj_0/obs/rgb"]
+            if rgb.shape[0] != ep.length + 1:
+                return f"{rgb.shape[0]} images for {ep.length} actions"
+            rgb[-1]  # the last chunk decompresses: the data is all there
+    except (OSError, ValueError, KeyError) as e:
+        return f"{type(e).__name__}: {e}"
+    if length is not None and ep.length != length:
+        return f"{ep.length} actions on disk, {length} in the manifest"
+    return None
 
 
 def _load_manifest(path: Path) -> dict:
