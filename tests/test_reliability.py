@@ -327,3 +327,50 @@ def test_augment_resume_after_kill_in_mid_instance_matches_uninterrupted_run(tmp
     assert "'instances': 3" in full.stdout and "'corrections': 6" in full.stdout
     _episodes_equal(tmp_path / "full", tmp_path / "part")
     assert len(Dataset(tmp_path / "part").records) == 6
+
+
+# ------------------------------------------------------------------------------ 7. parse_peek bounded
+def test_parse_peek_is_linear_on_unterminated_tags():
+    from topovla_ms.peek import parse_peek
+
+    text = "TRAJECTORY: " + "<ans>" * 19000 + " MASK: <ans>[(0.1, 0.2)]</ans>"  # 95k characters
+    t0 = time.perf_counter()
+    prompt, reason = parse_peek(text)
+    assert time.perf_counter() - t0 < 0.5  # was 10 s: a lazy regex retried from every <ans>
+    assert reason == "TRAJECTORY: has no <ans>...</ans>" and not prompt.paths
+    ok, reason = parse_peek("TRAJECTORY: <ans>[(0.5, 0.25)]</ans> <ans>x</ans> MASK: <ans>[(0.1, 0.2)]</ans>")
+    assert reason is None and ok.paths[0].tolist() == [[0.5, 0.25]]
+
+
+# ------------------------------------------------------------------------------ 8. empty batches
+@pytest.mark.parametrize("backend", ["auto", "eager", "compiled"])
+def test_hv_signature_of_an_empty_batch_is_empty(backend):
+    import torch
+
+    from topovla_ms import linking_jit
+    from topovla_ms.topology import hv_signature, linking_number, min_segment_distance
+
+    obstacle = torch.tensor([[0.0, -1, -1], [0, 1, -1], [0, 1, 1], [0, -1, 1]], dtype=torch.float64)
+    for loops in (torch.zeros(0, 8, 3, dtype=torch.float64), torch.zeros(0, 8, 3), torch.zeros(2, 0, 8, 3)):
+        r = hv_signature(loops, obstacle.to(loops.dtype), backend=backend)
+        shape = loops.shape[:-2]
+        assert r.hv.shape == r.value.shape == r.valid.shape == r.min_distance.shape == shape
+        assert r.hv.dtype == torch.long and r.valid.dtype == torch.bool
+        assert linking_number(loops, obstacle.to(loops.dtype), backend=backend).shape == shape
+        assert min_segment_distance(loops, obstacle.to(loops.dtype)).shape == shape
+    if linking_jit.available():  # the Numba kernel itself: no read past an empty side
+        lk, d2 = linking_jit.small_pairs(np.zeros((0, 8, 3)), obstacle.numpy()[None])
+        assert lk.shape == d2.shape == (0,)
+
+
+# ------------------------------------------------------------------------------ fullwidth digits
+def test_parsers_read_ascii_digits_only():
+    from topovla_ms.peek import parse_peek
+    from topovla_ms.prompts import parse_hv, parse_waypoints
+
+    w, reason = parse_waypoints("<wp>(１２,３４)</wp>")
+    assert w.shape == (0, 2) and reason is not None
+    assert parse_hv("<hv>１</hv>")[0] is None and parse_hv("<hv>1</hv>")[0] == 1
+    p, reason = parse_peek("TRAJECTORY: <ans>[(０.1, 0.2)]</ans> MASK: <ans>[]</ans>")
+    assert not p.paths and reason is not None
+    assert parse_waypoints("<wp>(12,34)</wp>")[1] is None

@@ -28,7 +28,7 @@ def _build():
     def kernel(a, b, lk_out, d2_out):  # pragma: no cover - compiled
         Ba, N = a.shape[0], a.shape[1]
         Bb, M = b.shape[0], b.shape[1]
-        B = max(Ba, Bb)
+        B = 0 if min(Ba, Bb) == 0 else max(Ba, Bb)  # an empty side: nothing to read
         tiny = np.finfo(np.float64).tiny
         nrm = np.empty((N, M))
         for k in range(B):
@@ -120,7 +120,7 @@ def available() -> bool:
 def small_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linking sum and min squared segment distance of closed ``a [Ba, N, 3]``, ``b [Bb, M, 3]`` (float64,
     ``Ba`` or ``Bb`` is 1 or both equal), as ``[B]`` arrays. Call :func:`available` first."""
-    B = max(a.shape[0], b.shape[0])
+    B = 0 if min(a.shape[0], b.shape[0]) == 0 else max(a.shape[0], b.shape[0])
     lk, d2 = np.empty(B), np.empty(B)
     _KERNEL(np.ascontiguousarray(a), np.ascontiguousarray(b), lk, d2)
     return lk, d2

@@ -477,8 +477,20 @@ def draw_peek_batch(images: Any, packed: Mapping[str, Any], style: PeekStyle = D
 # PEEK's text format
 # --------------------------------------------------------------------------------------------------
 
-_ANS_RE = re.compile(r"<ans>(.*?)</ans>", re.DOTALL)
-_FLOAT_PAIR_RE = re.compile(r"\(\s*(\d{1,3}(?:\.\d{1,6})?|\.\d{1,6})\s*,\s*(\d{1,3}(?:\.\d{1,6})?|\.\d{1,6})\s*\)")
+# ASCII digits only: `\d` would also read fullwidth or Arabic-Indic digits (and float() would accept them)
+_FLOAT_PAIR_RE = re.compile(
+    r"\(\s*([0-9]{1,3}(?:\.[0-9]{1,6})?|\.[0-9]{1,6})\s*,\s*([0-9]{1,3}(?:\.[0-9]{1,6})?|\.[0-9]{1,6})\s*\)")
+
+
+def _ans_body(chunk: str) -> str | None:
+    """The text of the first ``<ans>...</ans>`` in ``chunk`` (None if there is none), in linear time: the
+    leftmost ``<ans>`` and the first ``</ans>`` after it (what a lazy regex finds, without its quadratic
+    retries from every ``<ans>`` of an unterminated output)."""
+    start = chunk.find("<ans>")
+    if start < 0:
+        return None
+    end = chunk.find("</ans>", start + 5)
+    return None if end < 0 else chunk[start + 5 : end]
 _LIST_SEP_RE = re.compile(r"\s*,\s*")
 
 
@@ -530,18 +542,18 @@ def parse_peek(text: Any, max_points: int = 64) -> tuple[PeekPrompt, str | None]
         traj_part, mask_part = text[:mpos], text[mpos + len("MASK:") :]
         if "TRAJECTORY:" not in traj_part:
             return empty, "no TRAJECTORY: block"
-        mask_m = _ANS_RE.search(mask_part)
-        if mask_m is None:
+        mask_body = _ans_body(mask_part)
+        if mask_body is None:
             return empty, "MASK: has no <ans>...</ans>"
-        mask = _parse_point_list(mask_m.group(1))
+        mask = _parse_point_list(mask_body)
         if mask is None:
             return empty, "malformed MASK point list"
         paths = []
         for chunk in traj_part.split("TRAJECTORY:")[1:]:
-            m = _ANS_RE.search(chunk)
-            if m is None:
+            body = _ans_body(chunk)
+            if body is None:
                 return empty, "TRAJECTORY: has no <ans>...</ans>"
-            p = _parse_point_list(m.group(1))
+            p = _parse_point_list(body)
             if p is None:
                 return empty, "malformed TRAJECTORY point list"
             if p.shape[0]:

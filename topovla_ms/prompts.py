@@ -743,9 +743,10 @@ WP_OPEN, WP_CLOSE = "<wp>", "</wp>"
 EMPTY_WAYPOINTS_TEXT = WP_OPEN + WP_CLOSE  # the nominal target: "no prompt"
 HV_OPEN, HV_CLOSE = "<hv>", "</hv>"
 MAX_TEXT_CHARS = 100_000  # longer model output is rejected before any regex runs
-_PAIR_RE = re.compile(r"\(\s*([+-]?\d{1,7})\s*,\s*([+-]?\d{1,7})\s*\)")
+# ASCII digits only: `\d` would also read fullwidth or Arabic-Indic digits (and int() would accept them)
+_PAIR_RE = re.compile(r"\(\s*([+-]?[0-9]{1,7})\s*,\s*([+-]?[0-9]{1,7})\s*\)")
 _SEP_RE = re.compile(r"\s*,\s*")
-_HV_RE = re.compile(r"<hv>\s*([+-]?\d{1,7})\s*</hv>")
+_HV_RE = re.compile(r"<hv>\s*([+-]?[0-9]{1,7})\s*</hv>")
 
 
 def format_waypoints(waypoints: Any) -> str:

@@ -124,6 +124,9 @@ def _prepare(
     if cast:  # (cast=False: the numpy small-input path casts on its side, one call cheaper)
         dtype = _compute_dtype(a, b, accurate)
         a, b = a.to(dtype), b.to(dtype)
+    if batch.numel() == 0:  # an empty batch: both sides empty, so no kernel reads a shared side's row
+        a = a.expand(*batch, *a.shape[-2:])
+        b = b.expand(*batch, *b.shape[-2:])
     # keep a side whose leading dims are all 1 (e.g. one obstacle for every env) unexpanded
     if a.shape[:-2].numel() != 1 and a.shape[:-2] != batch:
         a = a.expand(*batch, *a.shape[-2:])
