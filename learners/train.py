@@ -206,6 +206,28 @@ def _set_rng_state(state: Mapping[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def data_generators(data: Any) -> list[torch.Generator]:
+    """The torch generators a data source draws batches with (a torchrl buffer's ``_rng``, a sampler's
+    ``generator``, those of a ``MixedSampler``'s ``sources``), in a fixed order: a checkpoint saves their
+    states so a resumed run draws the batches an uninterrupted one would."""
+    found: list[torch.Generator] = []
+
+    def visit(obj: Any, depth: int) -> None:
+        if obj is None or depth > 3:
+            return
+        for name in ("_rng", "generator"):
+            g = getattr(obj, name, None) if name in getattr(obj, "__dict__", {}) else None
+            if isinstance(g, torch.Generator) and all(g is not f for f in found):
+                found.append(g)
+        for name in ("_storage", "sources"):
+            child = getattr(obj, "__dict__", {}).get(name)
+            for c in (child if isinstance(child, (list, tuple)) else [child]):
+                visit(c, depth + 1)
+
+    visit(data, 0)
+    return found
+
+
 def _model_config(model: nn.Module) -> dict[str, Any] | None:
     cfg = getattr(model, "config", None)
     return cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None
@@ -397,6 +419,7 @@ def train(
     )
 
     # --- resume
+    data_gens = data_generators(data)
     step = 0
     resume_from: Path | None = None
     if resume is True:
@@ -415,6 +438,10 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         step = int(state["step"])
+        saved_data_rng = state.get("data_rng") or []
+        if len(saved_data_rng) == len(data_gens):
+            for g, st in zip(data_gens, saved_data_rng):
+                g.set_state(st)
         if info.world_size == 1:
             _set_rng_state(state["rng"])
         else:
@@ -436,7 +463,8 @@ def train(
         path = None
         if info.is_main:
             state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": at,
-                     "rng": _rng_state(), "world_size": info.world_size}
+                     "rng": _rng_state(), "world_size": info.world_size,
+                     "data_rng": [g.get_state() for g in data_gens]}
             path = save_checkpoint(ckpt_dir / f"step_{at:07d}", model, processor, cfg, state, extra_config)
             _prune(ckpt_dir, cfg.keep_last)
             if cfg.plot and metrics_file.is_file():

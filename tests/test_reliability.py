@@ -374,3 +374,58 @@ def test_parsers_read_ascii_digits_only():
     p, reason = parse_peek("TRAJECTORY: <ans>[(０.1, 0.2)]</ans> MASK: <ans>[]</ans>")
     assert not p.paths and reason is not None
     assert parse_waypoints("<wp>(12,34)</wp>")[1] is None
+
+
+# ------------------------------------------------------------------------------ kill -9 in training
+_TRAIN_RUN = textwrap.dedent(
+    """
+    import json, os, signal, sys
+    import topovla_ms.learners.train as T
+    from topovla_ms.cli import main
+
+    real = T.save_checkpoint
+    def dying_save(path, *a, **k):
+        out = real(path, *a, **k)
+        if os.environ.get("KILL_AFTER_CHECKPOINT") == path.name:
+            with open(path.parent.parent / "metrics.jsonl", "a") as f:
+                f.write('{"step": 4, "loss": 0.1')  # a torn last line, as a kill in mid-write leaves it
+            os.kill(os.getpid(), signal.SIGKILL)
+        return out
+    T.save_checkpoint = dying_save
+    sys.exit(main(json.loads(sys.argv[1])))
+    """
+)
+
+
+@pytest.mark.slow
+def test_train_vla_resume_after_kill_matches_uninterrupted_run(tmp_path):
+    from safetensors.numpy import load_file
+
+    from topovla_ms.learners.train import read_metrics
+
+    data = _dataset(tmp_path / "d", n=2)
+    script = tmp_path / "train.py"
+    script.write_text(_TRAIN_RUN)
+
+    def run(out, *extra, kill=""):
+        argv = ["train-vla", *_tiny_run(tmp_path, data, out, steps=6), *extra]
+        env = {**os.environ, "KILL_AFTER_CHECKPOINT": kill, "OMP_NUM_THREADS": "1"}
+        return subprocess.run([sys.executable, str(script), json.dumps(argv)], cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=300)
+
+    full = run(tmp_path / "full")
+    assert full.returncode == 0, full.stderr[-2000:]
+    killed = run(tmp_path / "part", kill="step_0000003")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    refused = run(tmp_path / "part")  # a fresh run over the killed one is refused ...
+    assert refused.returncode == 2 and "--resume" in refused.stderr
+    resumed = run(tmp_path / "part", "--resume")  # ... and --resume continues it past the torn line
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    ckpt = lambda run: load_file(str(tmp_path / run / "checkpoints" / "step_0000006" / "model.safetensors"))  # noqa: E731
+    a, b = ckpt("full"), ckpt("part")
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    rows = lambda run: [{k: v for k, v in r.items() if k != "samples_per_s"}  # noqa: E731
+                        for r in read_metrics(tmp_path / run / "metrics.jsonl")]
+    assert rows("full") == rows("part") and [r["step"] for r in rows("part")] == [1, 2, 3, 4, 5, 6]

@@ -165,6 +165,9 @@ def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | 
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, described = build_vla_data(
         model_cfg, run["data"], train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from)
+    import torch
+
+    torch.manual_seed(train_cfg.seed)  # the initial weights are the seed's: two runs of one config agree
     model = make_model(policy, model_cfg)
     return train(model, sampler, train_cfg, processor=processor, resume=resume, init_from=init_from,
                  extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described})

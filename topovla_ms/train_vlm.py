@@ -252,6 +252,7 @@ def train_vlm(run: Mapping[str, Any], *, resume: bool = False, init_from: str | 
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, eval_fn, described = build_vlm_data(
         model_cfg, run["data"], train_cfg.batch_size // world, train_cfg.seed + rank, proc_from)
+    torch.manual_seed(train_cfg.seed)  # the initial weights are the seed's: two runs of one config agree
     model = make_model(policy, model_cfg)
     return train(model, sampler, train_cfg, processor=processor, eval_fn=eval_fn, resume=resume, init_from=init_from,
                  extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described})
