@@ -207,6 +207,10 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         if not 0.0 <= prob <= 1.0:
             raise ValueError(f"options['mismatch_prob'] must be in [0, 1], got {prob}")
         if forced is not None:
+            flat = forced.reshape(-1).tolist() if hasattr(forced, "reshape") else (
+                list(forced) if isinstance(forced, (list, tuple)) else [forced])
+            if not all(isinstance(x, (bool, np.bool_)) for x in flat):
+                raise ValueError(f"options['mismatch'] must be a bool or a list of bools, got {forced!r}")
             mism = torch.as_tensor(forced, dtype=torch.bool, device=dev).reshape(-1)
             if mism.numel() not in (1, b):
                 raise ValueError(f"options['mismatch'] must be one bool or {b} bools (one per reset env), got {mism.numel()}")

@@ -214,6 +214,7 @@ class TopoBimanualEnv(BaseEnv):
             raise ValueError(f"{type(self).__name__} supports robot_uids=('panda', 'panda'), got {robot_uids!r}")
         if camera_width <= 0 or camera_height <= 0:
             raise ValueError(f"camera size must be positive, got {camera_width}x{camera_height}")
+        _check_env_kwargs(robot_init_qpos_noise, kwargs)
         if isinstance(domain_randomization, bool):
             domain_randomization = DomainRandomizationConfig(enabled=domain_randomization)
         self.dr = domain_randomization
@@ -609,3 +610,22 @@ def _wrap(a: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tenso
 def _materials_of(entity) -> list:
     comp = entity.find_component_by_type(sapien.render.RenderBodyComponent)
     return [] if comp is None else [s.material for s in comp.render_shapes]
+
+
+def _check_env_kwargs(qpos_noise: Any, kwargs: dict) -> None:
+    """One clear line for settings ManiSkill would take silently or fail on deep inside."""
+    import math
+
+    from mani_skill.envs.utils.system.backend import parse_backend_device_id, sim_backend_name_mapping
+
+    if isinstance(qpos_noise, bool) or not isinstance(qpos_noise, (int, float)) or not math.isfinite(qpos_noise) \
+            or qpos_noise < 0:
+        raise ValueError(f"robot_init_qpos_noise must be a finite number >= 0 (radians), got {qpos_noise!r}")
+    num_envs = kwargs.get("num_envs", 1)
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    backend = kwargs.get("sim_backend", "auto")
+    if backend != "auto":
+        name = parse_backend_device_id(backend)[0] if isinstance(backend, str) else backend
+        if name not in sim_backend_name_mapping:
+            raise ValueError(f"unknown sim_backend {backend!r}; use 'auto' or one of {sorted(sim_backend_name_mapping)}")

@@ -429,3 +429,71 @@ def test_train_vla_resume_after_kill_matches_uninterrupted_run(tmp_path):
     rows = lambda run: [{k: v for k, v in r.items() if k != "samples_per_s"}  # noqa: E731
                         for r in read_metrics(tmp_path / run / "metrics.jsonl")]
     assert rows("full") == rows("part") and [r["step"] for r in rows("part")] == [1, 2, 3, 4, 5, 6]
+
+
+# ------------------------------------------------------------------------------ smaller ones
+def test_stage_summaries_point_at_the_final_folder_not_the_partial_one(tmp_path):
+    from topovla_ms.stages import Stage, run_stages
+
+    def fn(section, inputs, out):
+        ckpt = out / "checkpoints" / "step_0000001"
+        ckpt.mkdir(parents=True)
+        (ckpt / "train_config.json").write_text(json.dumps({"train": {"output_dir": str(out)}}))
+        (out / "trials.csv").write_text(f"method,video\nbase,{out / 'videos' / 'a.mp4'}\n")
+        (out / "results.json").write_text(json.dumps({"video": str(out.resolve() / "videos" / "a.mp4")}))
+        return {"checkpoint": str(ckpt)}
+
+    [o] = run_stages([Stage("train", fn, {"x": 1})], tmp_path / "root", log=lambda m: None)
+    final = tmp_path / "root" / "train"
+    marker = json.loads((final / "_stage.json").read_text())
+    assert marker["summary"]["checkpoint"] == str(final / "checkpoints" / "step_0000001") == o.summary["checkpoint"]
+    cfg = json.loads((final / "checkpoints" / "step_0000001" / "train_config.json").read_text())
+    assert cfg["train"]["output_dir"] == str(final)
+    assert str(final / "videos" / "a.mp4") in (final / "trials.csv").read_text()
+    assert json.loads((final / "results.json").read_text())["video"] == str(final.resolve() / "videos" / "a.mp4")
+    assert ".partial" not in "".join(p.read_text() for p in final.rglob("*") if p.is_file())
+
+
+def test_results_json_is_strict_json(tmp_path):
+    from topovla_ms.report import TrialResult, load_trials, write_report
+
+    trials = [TrialResult("base", "box_pickup", s, True, False, True, 10) for s in range(2)]  # no mismatched start
+    paths = write_report(trials, tmp_path)
+
+    def no_nan(name):
+        raise ValueError(f"bare {name} in results.json")
+
+    data = json.loads(paths["json"].read_text(), parse_constant=no_nan)
+    assert data["summaries"][0]["correction_rate"] is None
+    assert load_trials(paths["json"]) == trials
+
+
+@pytest.mark.parametrize("kwargs, expect", [
+    ({"robot_init_qpos_noise": float("nan")}, "robot_init_qpos_noise"),
+    ({"robot_init_qpos_noise": -0.1}, "robot_init_qpos_noise"),
+    ({"num_envs": 0}, "num_envs must be an integer >= 1"),
+    ({"sim_backend": "bogus"}, "unknown sim_backend 'bogus'"),
+])
+def test_env_settings_get_one_clear_error(kwargs, expect):
+    import gymnasium as gym
+
+    import topovla_ms.tasks  # noqa: F401 - registers the envs
+
+    with pytest.raises(ValueError, match=expect.replace("(", r"\(")):
+        gym.make("TopoBoxPickup-v1", obs_mode="none", **kwargs)
+
+
+@pytest.mark.sim
+def test_box_pickup_mismatch_option_must_be_bools():
+    import gymnasium as gym
+
+    import topovla_ms.tasks  # noqa: F401
+
+    env = gym.make("TopoBoxPickup-v1", obs_mode="none", camera_width=32, camera_height=32)
+    try:
+        with pytest.raises(ValueError, match=r"options\['mismatch'\] must be a bool"):
+            env.reset(seed=0, options={"mismatch": "yes"})
+        _, info = env.reset(seed=0, options={"mismatch": True})
+        assert bool(info["mismatched"].all())
+    finally:
+        env.close()

@@ -168,6 +168,17 @@ def bar_plot(summaries: Sequence[MethodSummary], path: str | Path) -> Path:
     return path
 
 
+def _json_safe(x):
+    """NaN / inf (e.g. a rate over no mismatched trial) -> null: bare NaN is not JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
 def write_report(trials: Iterable[TrialResult], out_dir: str | Path) -> dict[str, Path]:
     """Write results.json, trials.csv, report.md and success.png into `out_dir`."""
     trials = list(trials)
@@ -181,8 +192,8 @@ def write_report(trials: Iterable[TrialResult], out_dir: str | Path) -> dict[str
         "plot": out / "success.png",
     }
     tmp = paths["json"].with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"summaries": [asdict(s) for s in summaries],
-                               "trials": [asdict(t) for t in trials]}, indent=2))
+    tmp.write_text(json.dumps(_json_safe({"summaries": [asdict(s) for s in summaries],
+                                          "trials": [asdict(t) for t in trials]}), indent=2, allow_nan=False))
     tmp.replace(paths["json"])
     with open(paths["csv"], "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(asdict(trials[0]).keys()) if trials else ["method"])

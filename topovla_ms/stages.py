@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 import uuid
@@ -81,15 +82,44 @@ def _call_stage(fn: Callable, section: Any, inputs: Mapping[str, Path], partial:
 def _finish(root: Path, stage: Stage, key: str, dep_keys: Mapping[str, str], partial: Path, summary: dict,
             seconds: float) -> str:
     run_id = uuid.uuid4().hex[:12]
+    out = root / stage.name
+    _repoint_summaries(partial, out)  # while _partial.json still marks the folder as resumable
+    summary.update(json.loads(_repoint(json.dumps(summary, default=str), partial, out)))
     (partial / MARKER).write_text(json.dumps(
         {"stage": stage.name, "key": key, "run_id": run_id, "status": "done", "seconds": seconds,
          "summary": summary, "deps": dict(dep_keys)}, indent=2, default=str))
     (partial / "_partial.json").unlink()
-    out = root / stage.name
     if out.exists():
         shutil.rmtree(out)
     partial.rename(out)
     return run_id
+
+
+def _repoint(text: str, partial: Path, out: Path) -> str:
+    for old, new in ((str(partial.resolve()), str(out.resolve())), (str(partial), str(out))):  # absolute first
+        text = text.replace(old, new)
+    return text
+
+
+_SUMMARY_SUFFIXES = (".json", ".jsonl", ".csv", ".md", ".yaml")
+
+
+def _repoint_summaries(partial: Path, out: Path, max_bytes: int = 8 << 20) -> None:
+    """Paths written while the stage ran name `<stage>.partial/`, which is renamed to `<stage>/`: rewrite
+    them in the small text summaries (`_stage.json`, a checkpoint's `train_config.json`, `results.json`,
+    `trials.csv`, reports) so no summary points at a folder that no longer exists."""
+    for path in partial.rglob("*"):
+        if path.suffix not in _SUMMARY_SUFFIXES or not path.is_file() or path.stat().st_size > max_bytes:
+            continue
+        try:
+            text = path.read_text()
+        except (UnicodeDecodeError, OSError):
+            continue
+        new = _repoint(text, partial, out)
+        if new != text:
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(new)
+            os.replace(tmp, path)
 
 
 def run_stages(stages: Sequence[Stage], root: str | Path, *, only: Sequence[str] | None = None,
