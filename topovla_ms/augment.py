@@ -502,9 +502,7 @@ def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], An
     """Algorithm 1 over `cfg.episodes` task instances; resumable per instance. Returns the counts."""
     from tqdm import tqdm
 
-    from topovla_ms.data.format import DatasetWriter
-
-    from topovla_ms.data.format import atomic_write_json
+    from topovla_ms.data.format import DatasetWriter, atomic_write_json
 
     key = {k: v for k, v in to_dict(cfg).items() if k not in _NOT_IN_KEY}
     writer = DatasetWriter(cfg.out, key, resume=cfg.resume)
