@@ -294,6 +294,11 @@ def claim_output_dir(output_dir: str | Path, *, resume: bool, overwrite: bool) -
     out = Path(output_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"training output {out} exists and is not a folder")
+    for parent in out.parents:  # checked before any data is loaded
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"training output {out}: {parent} is a file, not a folder")
+            break
     if resume and overwrite:
         raise ValueError("pass either --resume (continue the run) or --overwrite (replace it), not both")
     if resume or not holds_run(out):

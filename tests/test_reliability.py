@@ -26,6 +26,21 @@ from topovla_ms.data.synthetic import synthetic_episode
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def _log_to_this_tests_stderr():
+    """Loggers created during an earlier test (mani_skill's) keep that test's closed capture stream; point
+    them at this test's stderr, so a warning is a warning and not a 'Logging error' traceback."""
+    import logging
+
+    loggers = [logging.getLogger()] + [x for x in logging.root.manager.loggerDict.values()
+                                       if isinstance(x, logging.Logger)]
+    for logger in loggers:
+        for h in logger.handlers:
+            if type(h) is logging.StreamHandler and h.stream not in (sys.stderr, sys.stdout):
+                h.stream = sys.stderr  # (setStream would flush the closed one)
+    yield
+
+
 def _dataset(root: Path, n: int = 3, T: int = 6, image_size=(48, 48)) -> Path:
     w = DatasetWriter(root, {"synthetic": True})
     for i in range(n):
