@@ -512,3 +512,46 @@ def test_box_pickup_mismatch_option_must_be_bools():
         assert bool(info["mismatched"].all())
     finally:
         env.close()
+
+
+# ------------------------------------------------------------------------------ kill -9 in a real collection
+_COLLECT_RUN = textwrap.dedent(
+    """
+    import os, signal, sys
+    from topovla_ms.cli import main
+    real = os.replace
+    def dying_replace(src, dst):
+        if os.environ.get("KILL_AT") and str(dst).endswith(os.environ["KILL_AT"]):
+            os.kill(os.getpid(), signal.SIGKILL)  # kill -9 in the middle of writing that episode
+        real(src, dst)
+    os.replace = dying_replace
+    sys.exit(main(["collect", "--config", "configs/collect/quickstart.yaml", "--out", sys.argv[1], "--episodes", "2",
+                   "--image-size", "48", "48", "--max-steps", "4", "--keep-failed", "--no-progress",
+                   *sys.argv[2:]]))
+    """
+)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_real_collect_killed_mid_write_resumes_to_the_uninterrupted_dataset(tmp_path):
+    """The tiny preset's Box Pickup env and oracle, 4 steps per episode (stored although cut short): a
+    kill -9 between episode 1's .h5 and .json renames, `--resume` in a new process, bitwise the same."""
+    script = tmp_path / "collect.py"
+    script.write_text(_COLLECT_RUN)
+
+    def run(out, *extra, kill=""):
+        env = {**os.environ, "KILL_AT": kill, "OMP_NUM_THREADS": "1"}
+        return subprocess.run([sys.executable, str(script), str(out), *extra], cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=300)
+
+    full = run(tmp_path / "full")
+    assert full.returncode == 0, full.stderr[-2000:]
+    killed = run(tmp_path / "part", kill="ep_000001.json")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    assert [r.index for r in Dataset(tmp_path / "part").records] == [0]
+    resumed = run(tmp_path / "part", "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "1 episodes run (1 already done)" in resumed.stdout
+    _episodes_equal(tmp_path / "full", tmp_path / "part")
+    assert len(Dataset(tmp_path / "part").records) == 2
