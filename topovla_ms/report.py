@@ -318,6 +318,17 @@ def bar_plot(summaries: Sequence[MethodSummary], path: str | Path) -> Path:
     return path
 
 
+def _json_safe(x):
+    """NaN / inf (e.g. a rate over no mismatched trial) -> null: bare NaN is not JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
 def write_report(trials: Iterable[TrialResult], out_dir: str | Path, meta: dict | None = None) -> dict[str, Path]:
     """Write results.json, trials.csv, report.md and success.png into `out_dir`. `meta` (the split record
     of `topovla_ms.splits.describe`, plus anything else) goes into results.json and the report."""
@@ -334,8 +345,8 @@ def write_report(trials: Iterable[TrialResult], out_dir: str | Path, meta: dict 
     tmp = paths["json"].with_suffix(".json.tmp")
     analysis = update_analysis(trials)
     meta = dict(meta or {})
-    tmp.write_text(json.dumps({**meta, "summaries": [asdict(s) for s in summaries], "analysis": analysis,
-                               "trials": [asdict(t) for t in trials]}, indent=2))
+    tmp.write_text(json.dumps(_json_safe({**meta, "summaries": [asdict(s) for s in summaries], "analysis": analysis,
+                                          "trials": [asdict(t) for t in trials]}), indent=2, allow_nan=False))
     tmp.replace(paths["json"])
     with open(paths["csv"], "w", newline="") as f:
         fields = [k for k in (asdict(trials[0]) if trials else {"method": 0}) if k != "updates"]
