@@ -22,7 +22,7 @@ import random
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,8 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.95)
     eps: float = 1e-8
     grad_clip: float = 1.0  # max global grad norm; <= 0 disables clipping
+    ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (decay warms up to this);
+    #                         checkpoints then hold the EMA weights, the ones inference uses (diffusion_policy)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast; weights and optimizer stay fp32)
     seed: int = 0
     device: str = "auto"  # "auto" = this rank's GPU if CUDA is available, else CPU
@@ -73,6 +75,8 @@ class TrainConfig:
             raise ValueError(f"lr must be a positive number, got {self.lr}")
         if self.warmup_steps < 0 or not 0 <= self.min_lr_ratio <= 1:
             raise ValueError("warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -80,11 +84,11 @@ class TrainConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys: {sorted(unknown)}")
-        return cls(**dict(d))
+    def from_dict(cls, d: Mapping[str, Any], where: str = "train") -> TrainConfig:
+        """Unknown keys and wrong types are a ConfigError naming ``train.<key>`` and the expected type."""
+        from topovla_ms.config import build
+
+        return build(cls, d, where)
 
 
 @dataclass
@@ -206,6 +210,28 @@ def _set_rng_state(state: Mapping[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def data_generators(data: Any) -> list[torch.Generator]:
+    """The torch generators a data source draws batches with (a torchrl buffer's ``_rng``, a sampler's
+    ``generator``, those of a ``MixedSampler``'s ``sources``), in a fixed order: a checkpoint saves their
+    states so a resumed run draws the batches an uninterrupted one would."""
+    found: list[torch.Generator] = []
+
+    def visit(obj: Any, depth: int) -> None:
+        if obj is None or depth > 3:
+            return
+        for name in ("_rng", "generator"):
+            g = getattr(obj, name, None) if name in getattr(obj, "__dict__", {}) else None
+            if isinstance(g, torch.Generator) and all(g is not f for f in found):
+                found.append(g)
+        for name in ("_storage", "sources"):
+            child = getattr(obj, "__dict__", {}).get(name)
+            for c in (child if isinstance(child, (list, tuple)) else [child]):
+                visit(c, depth + 1)
+
+    visit(data, 0)
+    return found
+
+
 def _model_config(model: nn.Module) -> dict[str, Any] | None:
     cfg = getattr(model, "config", None)
     return cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None
@@ -259,6 +285,50 @@ def _prune(ckpt_dir: Path, keep: int) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def holds_run(output_dir: str | Path) -> bool:
+    """Whether ``output_dir`` already holds (part of) a training run: checkpoints or logged metrics."""
+    out = Path(output_dir)
+    ckpts = out / "checkpoints"
+    return (out / METRICS_FILE).is_file() or (ckpts.is_dir() and any(ckpts.iterdir()))
+
+
+def claim_output_dir(output_dir: str | Path, *, resume: bool, overwrite: bool) -> None:
+    """A fresh run never silently replaces an existing one: ``resume`` continues it, ``overwrite`` deletes
+    its checkpoints and metrics first; otherwise a ValueError names the folder and the two flags."""
+    out = Path(output_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"training output {out} exists and is not a folder")
+    for parent in out.parents:  # checked before any data is loaded
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"training output {out}: {parent} is a file, not a folder")
+            break
+    if resume and overwrite:
+        raise ValueError("pass either --resume (continue the run) or --overwrite (replace it), not both")
+    if resume or not holds_run(out):
+        return
+    if not overwrite:
+        raise ValueError(f"{out} already holds a training run; pass --resume to continue it or --overwrite to replace it")
+    shutil.rmtree(out / "checkpoints", ignore_errors=True)
+    for name in (METRICS_FILE, PLOT_FILE):
+        (out / name).unlink(missing_ok=True)
+
+
+def read_metrics(metrics_file: str | Path) -> list[dict]:
+    """The rows of ``metrics.jsonl``; a torn line (a kill in mid-write, only ever the last one) is skipped."""
+    rows = []
+    for line in Path(metrics_file).read_text(errors="replace").splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int):
+            rows.append(row)
+    return rows
+
+
 def find_resume_checkpoint(output_dir: str | Path) -> Path | None:
     latest = Path(output_dir) / "checkpoints" / LATEST_FILE
     return resolve_checkpoint(latest.parent) if latest.is_file() else None
@@ -272,7 +342,7 @@ def plot_loss_curve(metrics_file: str | Path, png: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in Path(metrics_file).read_text().splitlines() if line.strip()]
+    rows = read_metrics(metrics_file)
     train_rows = [r for r in rows if "loss" in r]
     eval_rows = [r for r in rows if any(k.startswith("eval/") for k in r)]
     n_plots = 2 if eval_rows else 1
@@ -305,6 +375,57 @@ def plot_loss_curve(metrics_file: str | Path, png: str | Path) -> Path:
     return Path(png)
 
 
+# ------------------------------------------------------------------------------------ EMA
+class WeightEMA:
+    """Exponential moving average of a model's floating-point state (parameters and buffers).
+
+    The decay warms up as ``1 - (1 + step)^-0.75`` (diffusion_policy's ``EMAModel`` with inv_gamma 1,
+    power 3/4) and is capped at ``max_decay``, so early averages do not drag in the random initialisation.
+    ``swapped(model)`` temporarily loads the averaged weights, for saving or evaluating.
+    """
+
+    def __init__(self, model: nn.Module, max_decay: float) -> None:
+        self.max_decay = float(max_decay)
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+
+    def decay(self, step: int) -> float:
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + step) ** -0.75))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int) -> None:
+        d = self.decay(step)
+        for k, v in model.state_dict().items():
+            if k in self.shadow:
+                self.shadow[k].lerp_(v.detach(), 1.0 - d)
+
+    class _Swap:
+        def __init__(self, ema: WeightEMA, model: nn.Module) -> None:
+            self.ema, self.model, self.saved = ema, model, None
+
+        def __enter__(self) -> nn.Module:
+            sd = self.model.state_dict()
+            self.saved = {k: sd[k].detach().clone() for k in self.ema.shadow}
+            self.model.load_state_dict(self.ema.shadow, strict=False)
+            return self.model
+
+        def __exit__(self, *exc: Any) -> None:
+            self.model.load_state_dict(self.saved, strict=False)
+
+    def swapped(self, model: nn.Module) -> WeightEMA._Swap:
+        return WeightEMA._Swap(self, model)
+
+
+class _NoSwap:
+    def __init__(self, model: nn.Module) -> None:
+        self.model = model
+
+    def __enter__(self) -> nn.Module:
+        return self.model
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+
 # ------------------------------------------------------------------------------------ the loop
 def train(
     model: nn.Module,
@@ -323,6 +444,7 @@ def train(
     ``resume``: True continues from ``<output_dir>/checkpoints/latest`` when one exists (a fresh start
     otherwise); a path continues from that checkpoint (which must exist). ``init_from``: start from a
     checkpoint's weights with a fresh optimizer and schedule (fine-tuning on an extra dataset).
+    With ``cfg.ema_decay > 0`` the checkpoints, and ``model`` when this returns, hold the EMA weights.
     ``processor`` (with ``save_pretrained``) is written into every checkpoint; ``preprocess`` defaults
     to ``processor.preprocess`` when the processor has one. ``extra_config`` (e.g. the data settings)
     is saved in ``train_config.json``.
@@ -358,7 +480,10 @@ def train(
     )
 
     # --- resume
+    data_gens = data_generators(data)
     step = 0
+    elapsed0 = 0.0  # training seconds of earlier invocations (a resumed run's wall clock continues)
+    ema: WeightEMA | None = None
     resume_from: Path | None = None
     if resume is True:
         resume_from = find_resume_checkpoint(out)
@@ -376,15 +501,27 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         step = int(state["step"])
+        elapsed0 = float(state.get("elapsed_s", 0.0))
+        if cfg.ema_decay > 0:  # the checkpoint's weights are the average; the raw ones live in the state file
+            ema = WeightEMA(model, cfg.ema_decay)
+            if "raw_model" not in state:
+                raise ValueError(f"{resume_from} was trained without EMA; resume it with train.ema_decay=0")
+            model.load_state_dict({k: v.to(device) for k, v in state["raw_model"].items()})
+        saved_data_rng = state.get("data_rng") or []
+        if len(saved_data_rng) == len(data_gens):
+            for g, st in zip(data_gens, saved_data_rng):
+                g.set_state(st)
         if info.world_size == 1:
             _set_rng_state(state["rng"])
         else:
             torch.manual_seed(cfg.seed + info.rank + 1000003 * step)
         if info.is_main and metrics_file.is_file():  # drop lines logged after that checkpoint
-            kept = [l for l in metrics_file.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
+            kept = [json.dumps(r) for r in read_metrics(metrics_file) if r["step"] <= step]
             metrics_file.write_text("".join(k + "\n" for k in kept))
     elif info.is_main and metrics_file.is_file():
         metrics_file.unlink()
+    if cfg.ema_decay > 0 and ema is None:
+        ema = WeightEMA(model, cfg.ema_decay)
 
     net: nn.Module = model
     if info.world_size > 1:
@@ -393,12 +530,20 @@ def train(
         net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None,
                   find_unused_parameters=cfg.ddp_find_unused_parameters)
 
+    def averaged():  # the weights inference uses: the EMA when there is one
+        return ema.swapped(model) if ema is not None else _NoSwap(model)
+
     def checkpoint(at: int) -> Path | None:
         path = None
         if info.is_main:
             state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": at,
-                     "rng": _rng_state(), "world_size": info.world_size}
-            path = save_checkpoint(ckpt_dir / f"step_{at:07d}", model, processor, cfg, state, extra_config)
+                     "rng": _rng_state(), "world_size": info.world_size,
+                     "elapsed_s": elapsed0 + time.perf_counter() - t_train,
+                     "data_rng": [g.get_state() for g in data_gens]}
+            if ema is not None:
+                state["raw_model"] = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            with averaged() as m:
+                path = save_checkpoint(ckpt_dir / f"step_{at:07d}", m, processor, cfg, state, extra_config)
             _prune(ckpt_dir, cfg.keep_last)
             if cfg.plot and metrics_file.is_file():
                 plot_loss_curve(metrics_file, out / PLOT_FILE)
@@ -409,9 +554,9 @@ def train(
         if eval_fn is None or not info.is_main:
             return
         model.eval()
-        with torch.no_grad():
+        with torch.no_grad(), averaged() as m:
             # None (a metric with nothing to measure yet) is left out rather than written as NaN
-            metrics = {f"eval/{k}": float(v) for k, v in eval_fn(model, at).items() if v is not None and math.isfinite(v)}
+            metrics = {f"eval/{k}": float(v) for k, v in eval_fn(m, at).items() if v is not None and math.isfinite(v)}
         model.train()
         with metrics_file.open("a") as f:
             f.write(json.dumps({"step": at, **metrics}) + "\n")
@@ -430,6 +575,7 @@ def train(
     last_loss = float("nan")
     t_log, n_log = time.perf_counter(), 0
     window: dict[str, float] = {}
+    t_train = time.perf_counter()
     model.train()
     while step < cfg.steps:
         raw = next(batches)
@@ -446,6 +592,8 @@ def train(
         optimizer.step()
         scheduler.step()
         step += 1
+        if ema is not None:
+            ema.update(model, step)
         last_loss = float(loss.detach())
         losses.append(last_loss)
         n_log += per_rank * info.world_size
@@ -459,7 +607,8 @@ def train(
             dt = time.perf_counter() - t_log
             n_steps = n_log // (per_rank * info.world_size)
             row = {"step": step, **{k: v / n_steps for k, v in window.items()}, "lr": scheduler.get_last_lr()[0],
-                   "grad_norm": float(grad_norm), "samples_per_s": n_log / max(dt, 1e-9)}
+                   "grad_norm": float(grad_norm), "samples_per_s": n_log / max(dt, 1e-9),
+                   "elapsed_s": round(elapsed0 + time.perf_counter() - t_train, 2)}
             with metrics_file.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             t_log, n_log, window = time.perf_counter(), 0, {}
@@ -472,6 +621,8 @@ def train(
     if losses or resume_from is None:
         evaluate(step)
         last_ckpt = checkpoint(step)
+    if ema is not None:  # the trained model is what was saved: the average
+        model.load_state_dict(ema.shadow, strict=False)
     return TrainResult(step=step, last_loss=last_loss, checkpoint=last_ckpt, output_dir=out, losses=losses)
 
 
@@ -486,7 +637,12 @@ def load_run_config(path: str | Path | None, sets: Iterable[str] = ()) -> dict[s
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"config file does not exist: {p}")
-        loaded = yaml.safe_load(p.read_text()) or {}
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"{p}: invalid YAML: {e}") from None
+        if loaded is None:
+            raise ValueError(f"{p}: the config file is empty")
         if not isinstance(loaded, dict):
             raise ValueError(f"{p}: a run config must be a mapping, got {type(loaded).__name__}")
         cfg = loaded
@@ -502,7 +658,30 @@ def load_run_config(path: str | Path | None, sets: Iterable[str] = ()) -> dict[s
             node = node[part]
             if not isinstance(node, dict):
                 raise ValueError(f"override {item!r}: {part!r} is not a section")
-        node[leaf] = yaml.safe_load(value)
+        try:
+            node[leaf] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            node[leaf] = value  # not YAML: the string itself (its type is checked with the section)
     for section in ("model", "train", "data"):
-        cfg.setdefault(section, {})
+        if cfg.get(section) is None:
+            cfg[section] = {}
+    check_run_sections(cfg, where=str(path) if path is not None else "run config")
     return cfg
+
+
+RUN_SECTIONS = ("policy", "model", "train", "data")
+
+
+def check_run_sections(run: Mapping[str, Any], where: str = "run config") -> None:
+    """A run config has only ``policy`` (a name) and the ``model`` / ``train`` / ``data`` mappings: a
+    misspelt section (``trian:``) is an error, not a silent default run."""
+    from topovla_ms.config import ConfigError
+
+    unknown = sorted(set(run) - set(RUN_SECTIONS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown top-level section(s) {unknown}; valid: {list(RUN_SECTIONS)}")
+    if "policy" in run and not isinstance(run["policy"], str):
+        raise ConfigError(f"{where}: policy: expected a string (a policy name), got {run['policy']!r}")
+    for section in ("model", "train", "data"):
+        if not isinstance(run.get(section, {}), Mapping):
+            raise ConfigError(f"{where}: {section}: expected a mapping, got {run[section]!r}")

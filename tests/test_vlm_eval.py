@@ -163,10 +163,17 @@ def test_cli_and_bad_inputs(synthetic_dirs, tmp_path):
     saved = json.loads((tmp_path / "o" / "vlm_eval.json").read_text())
     assert saved["frames"] == len(list(iter_frames(synthetic_dirs))) and saved["waypoints"]["chained"]["frames"] > 0
     assert (tmp_path / "o" / "vlm_eval.md").is_file() and (tmp_path / "o" / "confusion.png").is_file()
+    assert "split" not in saved  # only --task configurations come from a split's block
+    # a mislabelled split fails before any env is built (exit code 2, the CLI's error path)
+    for bad in (["--split", "test", "--seed", "500000"], ["--seed", "2500000"]):
+        assert main(["eval-vlm", "--vlm", str(tmp_path / "vlm"), "--task", "box_pickup", "--configurations", "3",
+                     "--out", str(tmp_path / "bad"), *bad]) == 2
+    assert not (tmp_path / "bad" / "configs").exists()
 
 
 @pytest.mark.parametrize("preset", ["configs/quickstart.yaml", "configs/pipeline/cable_threading.yaml",
-                                    "configs/pipeline/paper_box_pickup.yaml"])
+                                    "configs/pipeline/paper_box_pickup.yaml", "configs/pipeline/box_pickup.yaml",
+                                    "configs/pipeline/rope_pulling.yaml"])
 def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     from pathlib import Path
 
@@ -177,7 +184,13 @@ def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     cfg = resolve_config(root / preset)
     stage = next(s for s in build_stages(cfg) if s.name == "eval_vlm")
     assert stage.section["task"] == cfg["task"] and set(stage.section) <= EVAL_VLM_KEYS
-    assert list(stage.deps) == ["train_vlm"]
+    from topovla_ms.vlm_eval import set_plan
+
+    sec = {k: v for k, v in stage.section.items() if k not in ("task", "split", "sets", "data", "batch_size")}
+    set_plan(cfg["task"], sec, stage.section.get("sets"))  # unknown sets / keys fail here, not after training
+    # the pi_base rollout set reads pi_base as well
+    assert list(stage.deps) == (["train_base", "train_vlm"] if "rollout" in (stage.section.get("sets") or {})
+                                else ["train_vlm"])
 
 
 class _FakeEnv:
@@ -223,7 +236,7 @@ def test_box_pickup_configurations_through_the_pipeline_stage(tmp_path):
     from topovla_ms.pipeline import _stage_eval_vlm
 
     _tiny_vlm_checkpoint(tmp_path / "vlm", [TopoBoxPickupEnv.instruction])
-    seed = 1_000_000  # draws 0.41, 0.34, 0.40, 0.64 -> mismatched, mismatched, mismatched, nominal at 0.5
+    seed = 500_000  # the val split's first; draws 0.60, 0.31, 0.59, 0.69 -> nominal, mismatched, nominal, nominal
     expect = [bool(np.random.default_rng(seed + i).random() < 0.5) for i in range(4)]
     assert True in expect and False in expect
     # mismatch_prob: the task's default, 0.5; a few small drive steps keep the start's signature

@@ -13,7 +13,7 @@ import sys
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "pipeline": ("topovla_ms.pipeline", "run the whole pipeline (collect -> ... -> evaluate), cached and resumable"),
-    "evaluate": ("topovla_ms.evaluate", "closed-loop evaluation of methods (base, peek, ours, ours-gt, oracle)"),
+    "evaluate": ("topovla_ms.evaluate", "closed-loop evaluation of methods (base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle)"),
     "llamafactory-recipe": ("topovla_ms.learners.vlm.llamafactory",
                             "write a LLaMA-Factory training YAML with the paper's VLM settings"),
     "hv-demo": ("topovla_ms.hv_demo", "compute h^v for the bundled example loops and print them"),
@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-vla": ("topovla_ms.train_vla", "train, resume or fine-tune a VLA (native flow-matching policy) on dataset folders"),
     "train-vlm": ("topovla_ms.train_vlm", "train, resume or fine-tune the VLM (h^v + waypoint calls) on dataset folders"),
     "eval-vlm": ("topovla_ms.vlm_eval", "VLM h^v accuracy on unseen configurations (Table II) and waypoint error"),
+    "tables": ("topovla_ms.tables", "Tables I and II (mean, spread, pooled CI over pipeline seeds) from results/<task>/seed<k>/"),
 }
 
 
@@ -54,9 +55,24 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        print(f"topovla {args.command}: error: {e}", file=sys.stderr)
+    except (FileNotFoundError, ValueError, KeyError) as e:  # bad input: a config, a flag, a missing file
+        print(f"topovla {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 2
+    except OSError as e:  # the machine said no: permissions, a file where a folder should be, a full disk
+        print(f"topovla {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return 1
+
+
+def one_line(e: BaseException) -> str:
+    """An expected error as one line that names the path it is about (OSError's `filename`)."""
+    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+        where = f"{e.filename}" + (f" -> {e.filename2}" if e.filename2 else "")
+        text = f"{where}: {e.strerror}"
+    elif isinstance(e, KeyError) and len(e.args) == 1 and isinstance(e.args[0], str):
+        text = e.args[0]
+    else:
+        text = str(e) or type(e).__name__
+    return text.strip()
 
 
 if __name__ == "__main__":

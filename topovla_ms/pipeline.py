@@ -25,7 +25,7 @@ from topovla_ms.stages import Stage, StageOutcome, run_stages
 
 DEFAULT_CONFIG = "configs/quickstart.yaml"
 STAGE_NAMES = ("collect", "train_base", "augment", "train_vlm", "eval_vlm", "train_vla", "train_peek_vlm",
-               "train_peek_vla", "evaluate")
+               "train_peek_vla", "train_peek_vlm_dtrain", "train_peek_vla_dtrain", "evaluate")
 TOP_LEVEL_KEYS = {"out_dir", "task", "seed", "jobs", *STAGE_NAMES}
 
 
@@ -46,9 +46,11 @@ def _read_yaml(path: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"config file {path} does not exist")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise ValueError(f"{path} is not valid YAML: {e}") from e
+    if data is None:  # an empty file is a mistake (a wrong path, a truncated copy), not "nothing to do"
+        raise ValueError(f"{path}: the config file is empty")
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a mapping at the top level")
     return data
@@ -114,8 +116,9 @@ def _stage_collect(section: dict, inputs: Mapping[str, Path], out: Path) -> dict
             "episodes_per_minute": summary.episodes_per_minute}
 
 
-def _train(kind: str, section: dict, data_dirs: list[Path], out: Path) -> dict:
-    """Run `topovla train-vla` / `train-vlm`'s function on `data_dirs`, checkpoints in `out` (resumable)."""
+def _train(kind: str, section: dict, data_dirs: list[Path], out: Path, init_from: Path | None = None) -> dict:
+    """Run `topovla train-vla` / `train-vlm`'s function on `data_dirs`, checkpoints in `out` (resumable;
+    ``init_from``: start from that checkpoint's weights unless `out` already holds a checkpoint to resume)."""
     if kind == "vla":
         from topovla_ms.train_vla import train_vla as train_fn
     else:
@@ -124,8 +127,14 @@ def _train(kind: str, section: dict, data_dirs: list[Path], out: Path) -> dict:
     run = copy.deepcopy(section)
     run.setdefault("train", {})["output_dir"] = str(out)
     run.setdefault("data", {})["dirs"] = [str(d) for d in data_dirs]
-    res = train_fn(run, resume=True)
-    return {"step": res.step, "last_loss": res.last_loss, "checkpoint": str(res.checkpoint)}
+    from topovla_ms.learners.train import find_resume_checkpoint
+
+    if init_from is not None and find_resume_checkpoint(out) is None:
+        res = train_fn(run, init_from=init_from)
+    else:
+        res = train_fn(run, resume=True)
+    return {"step": res.step, "last_loss": res.last_loss, "checkpoint": str(res.checkpoint),
+            **({"init_from": str(init_from)} if init_from is not None else {})}
 
 
 def _stage_train_base(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -184,25 +193,21 @@ def _stage_train_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> di
 def _stage_eval_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
     """Table II: the trained VLM's h^v accuracy on unseen configurations sampled into `out/configs` (plus any
     `data` folders, e.g. held-out prompted episodes, for waypoint error); see `topovla_ms.vlm_eval`."""
-    from topovla_ms.vlm_eval import EVAL_VLM_KEYS, default_mismatch_prob, evaluate_vlm, sample_configurations
+    from topovla_ms.vlm_eval import run_eval_vlm_section
 
-    s = dict(section)
-    unknown = set(s) - EVAL_VLM_KEYS
-    if unknown or "task" not in s:
-        raise ValueError(f"eval_vlm: needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
-    task = s.pop("task")
-    data, batch_size = [Path(d) for d in s.pop("data", [])], int(s.pop("batch_size", 32))
-    n = int(s.pop("configurations", 100))
-    s.setdefault("mismatch_prob", default_mismatch_prob(task))
-    configs = sample_configurations(task, n, out=out / "configs", **s)
-    res = evaluate_vlm(inputs["train_vlm"], [configs, *data], out=out, batch_size=batch_size)
-    return {"hv_accuracy": res["hv"]["accuracy"], "hv_ci95": res["hv"]["ci95"], "frames": res["frames"],
-            "report": str(out / "vlm_eval.md")}
+    return run_eval_vlm_section(section, inputs["train_vlm"], out, policy=inputs.get("train_base"))
 
 
 def _stage_train_vla(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
-    # Initialised like the base policy (from scratch / the pretrained backbone), not from pi_base.
-    return _train("vla", section, _training_sets(inputs), out)
+    """Ours' VLA on D_train. ``init: scratch`` initialises it like the base policy (from scratch / the
+    pretrained backbone); ``init: base`` fine-tunes pi_base (its weights and normalisation statistics), so
+    the nominal skill is kept and the extra steps go to the prompted frames (docs/LEARNERS.md)."""
+    section = copy.deepcopy(section)
+    init = section.pop("init", "scratch")
+    if init not in ("scratch", "base"):
+        raise ValueError(f"train_vla.init must be 'scratch' or 'base', got {init!r}")
+    return _train("vla", section, _training_sets(inputs), out,
+                  init_from=inputs["train_base"] if init == "base" else None)
 
 
 def _stage_train_peek_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -227,6 +232,10 @@ def _stage_evaluate(section: dict, inputs: Mapping[str, Path], out: Path) -> dic
             specs.append(MethodSpec("base", vla=ckpt["train_base"]))
         elif name == "ours":
             specs.append(MethodSpec("ours", vla=ckpt["train_vla"], vlm=ckpt["train_vlm"]))
+        elif name == "ours-noprompt":
+            specs.append(MethodSpec("ours-noprompt", vla=ckpt["train_vla"]))
+        elif name == "peek-train":
+            specs.append(MethodSpec("peek-train", vla=ckpt["train_peek_vla_dtrain"], vlm=ckpt["train_peek_vlm_dtrain"]))
         elif name == "ours-gt":
             specs.append(MethodSpec("ours-gt", vla=ckpt["train_vla"]))
         elif name == "peek":
@@ -241,6 +250,14 @@ def _stage_evaluate(section: dict, inputs: Mapping[str, Path], out: Path) -> dic
     return {"report": str(paths["markdown"]), "results": str(paths["json"])}
 
 
+def _stage_train_peek_vlm_dtrain(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
+    return _train("vlm", section, _training_sets(inputs), out)
+
+
+def _stage_train_peek_vla_dtrain(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
+    return _train("vla", section, _training_sets(inputs), out)
+
+
 # How each training stage reads its data: pi_base sees raw nominal frames, our VLA sees our prompts drawn,
 # PEEK's VLA sees PEEK's masked + path-drawn frames, PEEK's VLM learns PEEK's paths and masking points.
 _DATA_MODES: dict[str, dict[str, Any]] = {
@@ -248,6 +265,8 @@ _DATA_MODES: dict[str, dict[str, Any]] = {
     "train_vla": {"draw_prompts": True},
     "train_peek_vla": {"draw_prompts": True, "prompts": "peek"},
     "train_peek_vlm": {"targets": "peek"},
+    "train_peek_vla_dtrain": {"draw_prompts": True, "prompts": "peek"},
+    "train_peek_vlm_dtrain": {"targets": "peek"},
 }
 
 _FNS = {
@@ -256,15 +275,19 @@ _FNS = {
     "augment": (_stage_augment, ("train_base",)),
     "train_vlm": (_stage_train_vlm, ("collect", "augment")),
     "eval_vlm": (_stage_eval_vlm, ("train_vlm",)),
-    "train_vla": (_stage_train_vla, ("collect", "augment")),
+    "train_vla": (_stage_train_vla, ("collect", "train_base", "augment")),
     "train_peek_vlm": (_stage_train_peek_vlm, ("collect",)),
     "train_peek_vla": (_stage_train_peek_vla, ("collect",)),
+    # PEEK on D_train (method `peek-train`): the paper does not say which data PEEK was trained on
+    "train_peek_vlm_dtrain": (_stage_train_peek_vlm_dtrain, ("collect", "augment")),
+    "train_peek_vla_dtrain": (_stage_train_peek_vla_dtrain, ("collect", "augment")),
 }
 
 
 def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
     """The stages present in `cfg`, in pipeline order, each with its resolved section."""
-    common = {"task": cfg["task"], "seed": cfg["seed"]}
+    from topovla_ms.splits import apply_pipeline_seed
+
     stages: list[Stage] = []
     present = [s for s in STAGE_NAMES if cfg.get(s) is not None]
     for name in present:
@@ -272,7 +295,9 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
         if name in _DATA_MODES:  # what the stage reads is part of its (hashed) section, not hidden in code
             section.setdefault("data", {}).update(_DATA_MODES[name])
         if name == "collect":
-            section = {**common, **section}
+            section = {"task": cfg["task"], **section}
+        # pipeline seed k: other demonstrations, Algorithm 1 draws and initialisations; same evaluation seeds
+        section = apply_pipeline_seed(name, section, cfg["seed"])
         if name in ("augment", "eval_vlm"):
             section = {"task": cfg["task"], **section}
         if name == "train_vlm" and section.get("hv_configurations"):
@@ -281,7 +306,8 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
             section = {"task": cfg["task"], **section}
             methods = section.get("methods", ["base", "peek", "ours"])
             deps = {"base": ["train_base"], "ours": ["train_vla", "train_vlm"], "ours-gt": ["train_vla"],
-                    "peek": ["train_peek_vla", "train_peek_vlm"], "oracle": []}
+                    "ours-noprompt": ["train_vla"], "peek": ["train_peek_vla", "train_peek_vlm"],
+                    "peek-train": ["train_peek_vla_dtrain", "train_peek_vlm_dtrain"], "oracle": []}
             need = sorted({d for m in methods for d in deps.get(m, [])}, key=STAGE_NAMES.index)
             missing = [d for d in need if d not in present]
             if missing:
@@ -289,6 +315,8 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
             stages.append(Stage(name, _stage_evaluate, section, deps=need))
             continue
         fn, deps = _FNS[name]
+        if name == "eval_vlm" and "rollout" in (section.get("sets") or {}):
+            deps = ("train_base", *deps)  # frames from pi_base's closed-loop rollouts
         missing = [d for d in deps if d not in present]
         if missing:
             raise ValueError(f"stage {name!r} needs {missing}, absent from the config")
@@ -296,21 +324,91 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
     return stages
 
 
+_VALIDATE_DIR = "<checked before the run>"  # stand-in for paths only known when a stage runs
+METHODS = ("base", "peek", "ours", "ours-gt", "oracle")
+
+
+def validate_stages(stages: list[Stage]) -> None:
+    """Check every stage's whole section before any stage runs, so a typo in a late section
+    (``evaluate.trails``) stops the run at once instead of after hours of earlier stages."""
+    from topovla_ms.config import load_config
+
+    if not stages:
+        raise ValueError("the pipeline config has no stage section; nothing to run "
+                         f"(stages: {', '.join(STAGE_NAMES)})")
+    for stage in stages:
+        s = copy.deepcopy(dict(stage.section))
+        try:
+            if stage.name == "collect":
+                from topovla_ms.collect import CollectConfig
+
+                load_config(CollectConfig, {**s, "out": _VALIDATE_DIR, "resume": True})
+            elif stage.name == "augment":
+                from topovla_ms.augment import AugmentConfig
+
+                load_config(AugmentConfig, {**s, "out": _VALIDATE_DIR, "resume": True, "policy": "oracle"})
+            elif stage.name in ("train_base", "train_vla", "train_peek_vla", "train_vlm", "train_peek_vlm",
+                                "train_peek_vla_dtrain", "train_peek_vlm_dtrain"):
+                if stage.name == "train_vla" and s.pop("init", "scratch") not in ("scratch", "base"):
+                    raise ValueError(f"init must be 'scratch' or 'base', got {stage.section['init']!r}")
+                hv_cfg = s.pop("hv_configurations", None)
+                if hv_cfg:
+                    unknown = set(hv_cfg) - HV_CONFIG_KEYS
+                    if unknown:
+                        raise ValueError(f"hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}")
+                s.setdefault("data", {})["dirs"] = [_VALIDATE_DIR]
+                s.setdefault("train", {})["output_dir"] = _VALIDATE_DIR
+                if stage.name in ("train_vlm", "train_peek_vlm", "train_peek_vlm_dtrain"):
+                    from topovla_ms.train_vlm import check_run
+                else:
+                    from topovla_ms.train_vla import check_run
+                check_run(s, where="section")
+            elif stage.name == "eval_vlm":
+                from topovla_ms.vlm_eval import EVAL_VLM_KEYS
+
+                unknown = set(s) - EVAL_VLM_KEYS
+                if unknown or "task" not in s:
+                    raise ValueError(f"needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
+            elif stage.name == "evaluate":
+                from topovla_ms.evaluate import EvalConfig
+
+                methods = s.pop("methods", ["base", "peek", "ours"])
+                bad = [m for m in methods if m not in METHODS] if isinstance(methods, list) else [methods]
+                if bad:
+                    raise ValueError(f"methods: unknown method(s) {bad}; known: {list(METHODS)}")
+                load_config(EvalConfig, s)
+        except (ValueError, KeyError, TypeError) as e:
+            msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+            raise ValueError(f"pipeline section {stage.name!r}: {msg}") from None
+
+
 def run_pipeline(config: str | Path | Mapping[str, Any], *, out_dir: str | Path | None = None,
-                 only: list[str] | None = None, force: list[str] = (), jobs: int | None = None) -> list[StageOutcome]:
-    """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1)."""
+                 only: list[str] | None = None, force: list[str] = (), jobs: int | None = None,
+                 seed: int | None = None) -> list[StageOutcome]:
+    """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1);
+    `seed`: the pipeline seed, overriding the config's (`topovla_ms.splits.apply_pipeline_seed`)."""
     cfg = resolve_config(config)
+    if seed is not None:
+        cfg["seed"] = seed
+    stages = build_stages(cfg)
+    validate_stages(stages)  # the whole config, before anything runs or is written
+    jobs = cfg.get("jobs", 1) if jobs is None else jobs
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     root = Path(out_dir or cfg["out_dir"])
     root.mkdir(parents=True, exist_ok=True)
     (root / "pipeline_config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     t0 = time.time()
-    outcomes = run_stages(build_stages(cfg), root, only=only, force=force, jobs=int(jobs or cfg.get("jobs", 1)))
+    outcomes = run_stages(stages, root, only=only, force=force, jobs=jobs)
     report = root / "evaluate" / "report.md"
     if report.is_file():
         shutil.copy(report, root / "report.md")
-        for name in ("success.png", "results.json"):
+        for name in ("success.png", "results.json", "trials.csv"):
             if (root / "evaluate" / name).is_file():
                 shutil.copy(root / "evaluate" / name, root / name)
+    for name in ("table2.json", "table2.md"):  # Table II per held-out set (`topovla tables` reads table2.json)
+        if (root / "eval_vlm" / name).is_file():
+            shutil.copy(root / "eval_vlm" / name, root / name)
     (root / "timings.json").write_text(json.dumps(
         {o.name: {"seconds": o.seconds, "skipped": o.skipped} for o in outcomes} | {"total": time.time() - t0},
         indent=2))
@@ -323,10 +421,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", action="append", choices=STAGE_NAMES, help="run only this stage (repeatable)")
     p.add_argument("--force", action="append", default=[], choices=STAGE_NAMES, help="re-run this stage")
     p.add_argument("--jobs", type=int, help="stages run at once when independent (default: the config's jobs)")
+    p.add_argument("--seed", type=int, help="pipeline seed 0-9: other demonstrations, Algorithm 1 draws and "
+                                            "initialisations, same evaluation seeds (default: the config's seed)")
 
 
 def run(args: argparse.Namespace) -> int:
-    outcomes = run_pipeline(args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs)
+    outcomes = run_pipeline(args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs,
+                            seed=args.seed)
     print("\n[pipeline] stages:")
     for o in outcomes:
         state = "cached" if o.skipped else f"{o.seconds:.0f} s"
