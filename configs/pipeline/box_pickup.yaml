@@ -10,14 +10,14 @@ seed: 0
 jobs: 2
 collect:                       # D_nominal
   preset: configs/collect/box_pickup.yaml
-  episodes: 30
+  episodes: 60
   image_size: [128, 128]
   domain_randomization: false
   env_kwargs: {mismatch_prob: 0.0}
 train_base:
   # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
-  preset: &vla_recipe configs/vla/quickstart.yaml
-  train: &vla_train {steps: 1000}
+  preset: &vla_recipe configs/vla/cpu.yaml   # issue 13's recipe (BENCHMARKS "VLA learning")
+  train: &vla_train {steps: 2000}
 augment:
   episodes: 10
   seed: 10000
@@ -41,9 +41,11 @@ eval_vlm:                      # Table II: the reset-state set + the held-out se
     rollout: {configurations: 50, image_size: 128}
     dr: {configurations: 50, image_size: 128}
     near_post: {configurations: 50, image_size: 128}
-train_vla:
+train_vla:                     # ours' VLA: pi_base fine-tuned on D_train, half of every batch nominal
   preset: *vla_recipe
-  train: *vla_train
+  init: base
+  train: {steps: 500, lr: 3.0e-4, warmup_steps: 50}
+  data: {nominal_share: 0.5}
 train_peek_vlm: &peek_vlm      # PEEK on D_nominal (method peek)
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm

@@ -8,12 +8,12 @@ seed: 0
 jobs: 2
 collect:
   preset: configs/collect/rope_pulling.yaml
-  episodes: 30
+  episodes: 20
   image_size: [128, 128]
 train_base:
   # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
-  preset: &vla_recipe configs/vla/quickstart.yaml
-  train: &vla_train {steps: 1000}
+  preset: &vla_recipe configs/vla/cpu.yaml   # issue 13's recipe (BENCHMARKS "VLA learning")
+  train: &vla_train {steps: 2000}
 augment:                       # perturbations never change h^v here, so D_corr / D_cont stay empty
   episodes: 4
   seed: 10000
@@ -30,9 +30,11 @@ eval_vlm:                      # every configuration has h^v = 0 here: Table II'
   sets:
     oracle: {configurations: 50, image_size: 128}
     dr: {configurations: 50, image_size: 128}
-train_vla:
+train_vla:                     # ours' VLA: pi_base fine-tuned on D_train, half of every batch nominal
   preset: *vla_recipe
-  train: *vla_train
+  init: base
+  train: {steps: 500, lr: 3.0e-4, warmup_steps: 50}
+  data: {nominal_share: 0.5}
 train_peek_vlm: &peek_vlm
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm
