@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 DATA_KEYS = {"dirs", "lerobot", "lerobot_share", "sources", "success_only", "draw_prompts", "stats_batches",
-             "scratch_dir", "max_waypoints", "prompts", "nominal_share"}
+             "scratch_dir", "max_waypoints", "prompts", "nominal_share", "stats"}
 
 
 def check_data_section(data: Mapping[str, Any]) -> None:
@@ -50,6 +50,9 @@ def check_data_section(data: Mapping[str, Any]) -> None:
                          f"got {prompts!r}")
     if prompts != "ours" and data.get("lerobot"):
         raise ValueError("LeRobot recordings carry the images they were exported with; use them with prompts='ours'")
+    if data.get("stats", "checkpoint") not in ("checkpoint", "data"):
+        raise ValueError(f"data.stats must be 'checkpoint' (a fine-tuned model keeps its checkpoint's normalisation "
+                         f"statistics) or 'data' (recomputed on this run's data), got {data.get('stats')!r}")
     share = data.get("nominal_share")
     if share is not None and not (isinstance(share, (int, float)) and 0.0 < float(share) < 1.0):
         raise ValueError(f"data.nominal_share must be a number in (0, 1) or null, got {share!r}")
@@ -194,8 +197,11 @@ def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | 
     claim_output_dir(train_cfg.output_dir, resume=resume, overwrite=overwrite)
     stats_from = None
     if init_from is not None:
-        stats_from = resolve_checkpoint(init_from)
-        model_dict = {k: v for k, v in read_config(stats_from).items() if k != "type"}  # the checkpoint's architecture
+        init_ckpt = resolve_checkpoint(init_from)
+        model_dict = {k: v for k, v in read_config(init_ckpt).items() if k != "type"}  # the checkpoint's architecture
+        # data.stats: data -> statistics of this run's data (D_train holds actions far outside D_nominal's
+        # spread: Algorithm 1's corrections rotate the gripper, 10-45 nominal std devs; BENCHMARKS "VLA learning")
+        stats_from = None if run["data"].get("stats") == "data" else init_ckpt
     else:
         model_dict = dict(run["model"])
         if resume:
