@@ -33,6 +33,7 @@ from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
 from .appearance import TEXTURE_KINDS, MaterialGroup, attach_solid_textures, paint_group
+from .render_detail import RENDER_DETAILS, panda_agent_cls, resolve_render_detail
 
 __all__ = [
     "DomainRandomizationConfig", "PandaIK", "TopoBimanualEnv", "ARM_CHAIN_LINKS", "look_at_pose", "forward_gripper_rot",
@@ -208,8 +209,12 @@ class TopoBimanualEnv(BaseEnv):
     def __init__(
         self, *args, robot_uids=("panda", "panda"), control_mode: str = "pd_ee_delta_pose",
         robot_init_qpos_noise: float = 0.02, camera_width: int = 224, camera_height: int = 224,
-        domain_randomization: bool | DomainRandomizationConfig = False, **kwargs,
+        domain_randomization: bool | DomainRandomizationConfig = False, render_detail: str = "auto", **kwargs,
     ):
+        """``render_detail``: the arms' visual meshes, ``"full"`` (ManiSkill's), ``"low"`` (decimated, ~15x
+        fewer triangles: the CPU render path, tasks/render_detail.py) or ``"auto"`` (low on the
+        ``physx_cpu`` sim backend, full otherwise). Only visual geometry differs; the resolved value is
+        ``self.render_detail``."""
         if tuple(robot_uids) != ("panda", "panda"):
             raise ValueError(f"{type(self).__name__} supports robot_uids=('panda', 'panda'), got {robot_uids!r}")
         if camera_width <= 0 or camera_height <= 0:
@@ -217,6 +222,9 @@ class TopoBimanualEnv(BaseEnv):
         if isinstance(domain_randomization, bool):
             domain_randomization = DomainRandomizationConfig(enabled=domain_randomization)
         self.dr = domain_randomization
+        if render_detail not in RENDER_DETAILS:
+            raise ValueError(f"render_detail must be one of {RENDER_DETAILS}, got {render_detail!r}")
+        self._render_detail_arg = render_detail
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.camera_width, self.camera_height = int(camera_width), int(camera_height)
         self._dr_groups: list[MaterialGroup] = []
@@ -252,7 +260,15 @@ class TopoBimanualEnv(BaseEnv):
 
     # ------------------------------------------------------------------ loading
     def _load_agent(self, options: dict):
-        super()._load_agent(options, [sapien.Pose(p=p) for p in self.robot_base_positions()])
+        # The agents are ManiSkill's Panda or its low-poly-visual twin (same uid, kinematics, collisions);
+        # robot_uids stays ("panda", "panda") for everything that reads it.
+        self.render_detail = resolve_render_detail(self._render_detail_arg, self.backend.sim_backend)
+        agent_cls = panda_agent_cls(self.render_detail)
+        uids, self.robot_uids = self.robot_uids, (agent_cls, agent_cls)
+        try:
+            super()._load_agent(options, [sapien.Pose(p=p) for p in self.robot_base_positions()])
+        finally:
+            self.robot_uids = uids
 
     def robot_base_positions(self) -> list[list[float]]:
         x, y, z = self.robot_base_x, self.robot_base_y, self.robot_base_z
