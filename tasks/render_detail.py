@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "RENDER_DETAILS", "LOW_POLY_DIR", "LOW_POLY_RATIO", "resolve_render_detail", "panda_agent_cls",
+    "RENDER_DETAILS", "LOW_POLY_DIR", "LOW_POLY_RATIOS", "LOW_POLY_TOLERANCE", "resolve_render_detail", "panda_agent_cls",
     "build_low_poly_panda", "low_poly_urdf",
 ]
 
@@ -43,9 +43,15 @@ def _asset_dir() -> Path:
 
 LOW_POLY_DIR = _asset_dir()
 """Where the shipped low-poly Panda visual meshes live (package data of ``topovla_ms``)."""
-LOW_POLY_RATIO = 0.06
-"""Fraction of each visual mesh's triangles kept by :func:`build_low_poly_panda` (parts below
-``LOW_POLY_MIN_FACES`` are kept whole)."""
+LOW_POLY_RATIOS = (0.04, 0.06, 0.09, 0.13, 0.2, 0.3, 0.5)
+"""Fractions of a primitive's triangles :func:`build_low_poly_panda` tries, smallest first; it keeps the
+first within ``LOW_POLY_TOLERANCE`` of the full surface (primitives below ``LOW_POLY_MIN_FACES`` stay whole)."""
+LOW_POLY_TOLERANCE = (3e-3, 12e-3)
+"""Allowed distance (m, sampled both ways) between a decimated primitive and the full one: 99th percentile
+and maximum. A 128 px scene-camera pixel spans ~1 cm at the arms' distance (1.2-1.6 m): the surface moves
+by well under a pixel almost everywhere and by about one pixel at worst (small ridges and bolts)."""
+LOW_POLY_AGGRESSIVENESS = (7, 3)
+"""``fast_simplification``'s ``agg`` values tried per ratio (7 is its default; 3 keeps some shapes better)."""
 LOW_POLY_MIN_FACES = 200
 CREASE_ANGLE_DEG = 35.0
 """Normals are smoothed across edges flatter than this and split at sharper ones (the full meshes' look)."""
@@ -66,16 +72,33 @@ def _maniskill_panda_dir() -> Path:
     return Path(PACKAGE_ASSET_DIR) / "robots" / "panda"
 
 
-def build_low_poly_panda(out_dir: str | os.PathLike | None = None, ratio: float = LOW_POLY_RATIO,
-                         min_faces: int = LOW_POLY_MIN_FACES) -> dict[str, tuple[int, int]]:
+def _deviation(a, b, n: int = 60000) -> tuple[float, float]:
+    """Sampled symmetric surface distance (m) between two meshes, ``(99th percentile, max)`` over 4k points
+    of each to 60k points of the other (the sampling floor is well below a millimetre on a Panda part)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    d = np.concatenate([
+        cKDTree(trimesh.sample.sample_surface(y, n, seed=1)[0]).query(trimesh.sample.sample_surface(x, 4000, seed=0)[0])[0]
+        for x, y in ((a, b), (b, a))
+    ])
+    return float(np.quantile(d, 0.99)), float(d.max())
+
+
+def build_low_poly_panda(out_dir: str | os.PathLike | None = None, ratios: tuple[float, ...] = LOW_POLY_RATIOS,
+                         tolerance: tuple[float, float] = LOW_POLY_TOLERANCE, min_faces: int = LOW_POLY_MIN_FACES,
+                         files: tuple[str, ...] | None = None) -> dict[str, tuple[int, int]]:
     """Decimate ManiSkill's Panda visual meshes (``franka_description/meshes/visual/*.glb``) into ``out_dir``.
 
     Per glTF primitive (one material each): weld the vertices by position first (the files store an
     unconnected triangle soup, three vertices per face, and a decimator run on that collapses every
-    triangle on its own: scattered points), quadric-decimate with ``fast_simplification`` to ``ratio`` of
-    the faces, then recompute normals smooth within ``CREASE_ANGLE_DEG`` and split at sharper edges. The
-    material object and the scene graph (node names and transforms) are kept, so the meshes sit in the
-    same link frames. Returns ``{file: (faces before, faces after)}``.
+    triangle on its own: scattered points), quadric-decimate with ``fast_simplification`` to the smallest
+    of ``ratios`` (trying each ``LOW_POLY_AGGRESSIVENESS``) whose result stays within ``tolerance`` of the
+    full surface, then recompute normals smooth
+    within ``CREASE_ANGLE_DEG`` and split at sharper edges. The material object and the scene graph (node
+    names and transforms) are kept, so the meshes sit in the same link frames. ``files`` limits it to some
+    file names (e.g. ``("link0.glb",)``). Returns ``{file: (faces before, faces after)}``. The shipped
+    meshes came from ``python -c "from topovla_ms.tasks.render_detail import build_low_poly_panda as b; print(b())"``.
     """
     import fast_simplification
     import trimesh
@@ -85,19 +108,34 @@ def build_low_poly_panda(out_dir: str | os.PathLike | None = None, ratio: float 
     src_dir = _maniskill_panda_dir() / "franka_description" / "meshes" / "visual"
     counts = {}
     for src in sorted(src_dir.glob("*.glb")):
+        if files is not None and src.name not in files:
+            continue
         scene = trimesh.load(src, force="scene", process=False)
         before = after = 0
         for name, geom in list(scene.geometry.items()):
-            mesh = trimesh.Trimesh(geom.vertices, geom.faces, process=False)
-            mesh.merge_vertices(merge_tex=True, merge_norm=True)
+            full = trimesh.Trimesh(geom.vertices, geom.faces, process=False)
+            full.merge_vertices(merge_tex=True, merge_norm=True)
             before += len(geom.faces)
-            target = max(min_faces, int(round(len(mesh.faces) * ratio)))
-            if len(mesh.faces) > target:
-                v, f = fast_simplification.simplify(
-                    np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64),
-                    target_reduction=1.0 - target / len(mesh.faces),
-                )
-                mesh = trimesh.Trimesh(v, f, process=True)
+            mesh = full
+            for ratio in ratios:
+                target = max(min_faces, int(round(len(full.faces) * ratio)))
+                if target >= len(full.faces):
+                    mesh = full
+                    break
+                for agg in LOW_POLY_AGGRESSIVENESS:
+                    v, f = fast_simplification.simplify(
+                        np.asarray(full.vertices, dtype=np.float64), np.asarray(full.faces, dtype=np.int64),
+                        target_reduction=1.0 - target / len(full.faces), agg=agg,
+                    )
+                    mesh = trimesh.Trimesh(v, f, process=True)
+                    q99, dmax = _deviation(full, mesh)
+                    if q99 <= tolerance[0] and dmax <= tolerance[1]:
+                        break
+                else:
+                    continue
+                break
+            else:
+                mesh = full
             mesh = trimesh.graph.smooth_shade(mesh, angle=np.radians(CREASE_ANGLE_DEG))
             mesh.visual = trimesh.visual.TextureVisuals(material=geom.visual.material)
             after += len(mesh.faces)
