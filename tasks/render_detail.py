@@ -28,7 +28,7 @@ import numpy as np
 
 __all__ = [
     "RENDER_DETAILS", "LOW_POLY_DIR", "LOW_POLY_RATIOS", "LOW_POLY_TOLERANCE", "resolve_render_detail", "panda_agent_cls",
-    "build_low_poly_panda", "low_poly_urdf",
+    "build_low_poly_panda", "low_poly_urdf", "ground_width",
 ]
 
 RENDER_DETAILS = ("auto", "full", "low")
@@ -203,3 +203,10 @@ def panda_agent_cls(detail: str):
     if detail != "low":
         raise ValueError(f"detail must be 'full' or 'low', got {detail!r}")
     return type("PandaLowPoly", (Panda,), {"urdf_path": low_poly_urdf(), "__module__": __name__})
+
+
+def ground_width(detail: str) -> int:
+    """Side (m) of ManiSkill's checkered floor mesh: its default 100 m (20k triangles, ~10 % of a low-poly
+    frame) or 30 m on the low path. The grid texture's phase does not depend on the width and the
+    cameras see the floor out to ~7 m, so the pixels are the same; the collision plane is infinite either way."""
+    return 100 if detail == "full" else 30

@@ -33,7 +33,7 @@ from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
 from .appearance import TEXTURE_KINDS, MaterialGroup, attach_solid_textures, paint_group
-from .render_detail import RENDER_DETAILS, panda_agent_cls, resolve_render_detail
+from .render_detail import RENDER_DETAILS, ground_width, panda_agent_cls, resolve_render_detail
 
 __all__ = [
     "DomainRandomizationConfig", "PandaIK", "TopoBimanualEnv", "ARM_CHAIN_LINKS", "look_at_pose", "forward_gripper_rot",
@@ -287,7 +287,7 @@ class TopoBimanualEnv(BaseEnv):
             tables.append(b.build_static(name=f"table_{i}"))
         self.table = Actor.merge(tables, name="table")
         self._dr_groups.append(MaterialGroup.of([_materials_of(t) for t in self.table._objs], free_color=self.dr.table_colors))
-        self.ground = build_ground(self.scene, altitude=-self.table_height)
+        self.ground = build_ground(self.scene, floor_width=ground_width(self.render_detail), altitude=-self.table_height)
         if self.robot_base_z < -0.05:  # robots stand on pedestals beside the table
             pb = self.scene.create_actor_builder()
             h = (self.robot_base_z + self.table_height) / 2

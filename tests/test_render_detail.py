@@ -185,6 +185,7 @@ def test_segmentation_masks_match_the_full_meshes():
                 robot=[o.entity.per_scene_id for a in u.agent.agents for link in a.robot.links for o in link._objs],
                 box=[u.box._objs[0].per_scene_id],
                 table=[o.per_scene_id for o in u.table._objs],
+                ground=[o.per_scene_id for o in u.ground._objs],  # the low path's floor mesh is 30 m, not 100 m
             )
         finally:
             env.close()
