@@ -3,6 +3,7 @@ prompting (VLM calls / ground-truth planning + drawing) and VLA inference.
 
     .venv/bin/python benchmarks/bench_evaluate.py --trials 2 --max-steps 100
     .venv/bin/python benchmarks/bench_evaluate.py --trials 4 --workers 2 --methods base oracle
+    .venv/bin/python benchmarks/bench_evaluate.py --trials 2 --methods base ours --render-detail full
 
 The policies are randomly initialised native models of the quickstart size (96 px, dim 128; what they do
 does not change the cost of a step much, but a random VLA never finishes early, so trials run to the step
@@ -47,12 +48,14 @@ def main() -> None:
     p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--render-detail", default="auto", choices=["auto", "full", "low"],
+                   help="the tasks' render_detail (docs/rendering.md), passed as env_kwargs")
     p.add_argument("--vla", help="a real VLA checkpoint instead of the random one")
     p.add_argument("--vlm", help="a real VLM checkpoint instead of the random one")
     args = p.parse_args()
 
     cfg = EvalConfig(task=args.task, trials=args.trials, max_steps=args.max_steps, image_size=args.image_size,
-                     workers=args.workers, videos=0)
+                     workers=args.workers, videos=0, env_kwargs={"render_detail": args.render_detail})
     with tempfile.TemporaryDirectory() as tmp:
         env = make_env(cfg)
         env.reset(seed=0)
@@ -70,7 +73,7 @@ def main() -> None:
         wall = time.perf_counter() - t0
         timing = json.loads((Path(tmp) / "out" / "eval_config.json").read_text())["seconds_per_trial"]
     print(f"task {args.task}, {args.trials} trials x {args.max_steps} steps, {args.image_size} px, "
-          f"workers {args.workers}, torch threads 1; first render of a process {first:.1f} s; "
+          f"workers {args.workers}, render_detail {args.render_detail}, torch threads 1; first render of a process {first:.1f} s; "
           f"evaluate() wall {wall:.1f} s")
     print("| method | s / trial | env steps | renders | prompts (VLM / GT planning) | VLA / oracle | reset |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
