@@ -211,7 +211,7 @@ class TopoBimanualEnv(BaseEnv):
         robot_init_qpos_noise: float = 0.02, camera_width: int = 224, camera_height: int = 224,
         domain_randomization: bool | DomainRandomizationConfig = False, render_detail: str = "auto", **kwargs,
     ):
-        """``render_detail``: the arms' visual meshes, ``"full"`` (ManiSkill's), ``"low"`` (decimated, ~15x
+        """``render_detail``: the arms' visual meshes, ``"full"`` (ManiSkill's), ``"low"`` (decimated, ~13x
         fewer triangles: the CPU render path, tasks/render_detail.py) or ``"auto"`` (low on the
         ``physx_cpu`` sim backend, full otherwise). Only visual geometry differs; the resolved value is
         ``self.render_detail``."""
