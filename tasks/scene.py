@@ -287,7 +287,9 @@ class TopoBimanualEnv(BaseEnv):
             tables.append(b.build_static(name=f"table_{i}"))
         self.table = Actor.merge(tables, name="table")
         self._dr_groups.append(MaterialGroup.of([_materials_of(t) for t in self.table._objs], free_color=self.dr.table_colors))
-        self.ground = build_ground(self.scene, floor_width=ground_width(self.render_detail), altitude=-self.table_height)
+        self.ground = build_ground(
+            self.scene, floor_width=ground_width(self.render_detail), altitude=-self.table_height
+        )
         if self.robot_base_z < -0.05:  # robots stand on pedestals beside the table
             pb = self.scene.create_actor_builder()
             h = (self.robot_base_z + self.table_height) / 2
