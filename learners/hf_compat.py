@@ -19,7 +19,6 @@ Nothing else in the project imports ``transformers`` at module import time.
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import json
 from pathlib import Path
@@ -44,17 +43,6 @@ def require(*modules: str) -> None:
             raise ImportError(
                 f"transformers {transformers.__version__} is too old (Qwen3-VL needs >= 5): {INSTALL_HINT}"
             )
-
-
-def has_torchvision() -> bool:
-    """True when torchvision imports *and* works with this torch (a mismatched wheel fails on its ops)."""
-    if importlib.util.find_spec("torchvision") is None:
-        return False
-    try:
-        importlib.import_module("torchvision")
-    except Exception:  # noqa: BLE001 - e.g. "operator torchvision::nms does not exist"
-        return False
-    return True
 
 
 def _pil_image_processor_from_json(path: Path) -> Any:

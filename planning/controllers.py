@@ -14,7 +14,6 @@ from typing import Callable
 
 import torch
 
-from .kinematics import PandaKinematics, matrix_to_pose7
 from .oracle import CartesianController, CartesianControllerConfig, quat_angle
 
 StepCallback = Callable[[torch.Tensor, dict, torch.Tensor, torch.Tensor], None]  # (action, info, term, trunc)
@@ -110,26 +109,6 @@ def drive_tcp(
     return DriveResult(_at_pose(u, arm, wp[-1], pos_tol, rot_tol), steps, info, torch.stack(path), terminated)
 
 
-def joint_path_tcp_waypoints(kin: PandaKinematics, path: torch.Tensor, spacing: float = 0.03) -> torch.Tensor:
-    """TCP poses `[K, 7]` along a joint path, roughly every `spacing` metres of TCP travel (FK of a
-    densified path), for `drive_tcp` to track: the executed motion follows the planned TCP route."""
-    path = kin._check_q(path).reshape(-1, 7)
-    dense = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
-        n = max(2, int(torch.ceil((b - a).abs().max() / 0.02)) + 1)
-        dense.append(a + torch.linspace(0, 1, n)[1:, None] * (b - a))
-    q = torch.cat(dense)
-    T = kin.tcp_pose(q)
-    poses = matrix_to_pose7(T)
-    keep = [0]
-    for i in range(1, poses.shape[0]):
-        if (poses[i, :3] - poses[keep[-1], :3]).norm() >= spacing:
-            keep.append(i)
-    if keep[-1] != poses.shape[0] - 1:
-        keep.append(poses.shape[0] - 1)
-    return poses[keep[1:]] if len(keep) > 1 else poses[-1:]
-
-
 def drive_both(
     env,
     targets: torch.Tensor,
@@ -141,9 +120,10 @@ def drive_both(
     controller: CartesianControllerConfig | None = None,
     on_step: StepCallback | None = None,
     stop: Callable[[dict], bool] | None = None,
+    path_arm: int = 1,
 ) -> DriveResult:
     """Drive both TCPs (single env) to `targets [2, 7]` with gripper commands `grippers [2]` -- the IK
-    end-effector controller of ContinueTask's fallback. `tcp_path` is the right arm's TCP path."""
+    end-effector controller of ContinueTask's fallback. `tcp_path` is arm `path_arm`'s TCP path."""
     u = env.unwrapped
     if int(getattr(u, "num_envs", 1)) != 1:
         raise ValueError("drive_both drives a single env")
@@ -152,7 +132,9 @@ def drive_both(
     if not torch.isfinite(tgt).all():
         raise ValueError("targets contain NaN or inf")
     ctrl = CartesianController(controller)
-    path = [u.ee_poses()[0, 1, :3].cpu()]
+    if path_arm not in (0, 1):
+        raise ValueError(f"path_arm must be 0 or 1, got {path_arm}")
+    path = [u.ee_poses()[0, path_arm, :3].cpu()]
     info, steps, terminated = None, 0, False
 
     def at_target() -> bool:
@@ -163,7 +145,7 @@ def drive_both(
         action = ctrl(env, tgt[None].to(u.device), grip[None].to(u.device))
         _, _, term, trunc, info = env.step(action)
         steps += 1
-        path.append(u.ee_poses()[0, 1, :3].cpu())
+        path.append(u.ee_poses()[0, path_arm, :3].cpu())
         if on_step is not None:
             on_step(action, info, term, trunc)
         if bool(torch.as_tensor(term).any()):

@@ -112,12 +112,6 @@ def ring_primitives(center, normal, radius: float, tube_radius: float, segments:
     return [Capsule(pts[i].tolist(), pts[i + 1].tolist(), tube_radius, f"{name}{i}") for i in range(segments)]
 
 
-def polyline_capsules(points, radius: float, name: str = "rope") -> list[Capsule]:
-    """Consecutive points `[K, 3]` (a rope or cable centreline) as K-1 capsules."""
-    pts = torch.as_tensor(points, dtype=torch.float64).reshape(-1, 3)
-    return [Capsule(pts[i].tolist(), pts[i + 1].tolist(), radius, f"{name}{i}") for i in range(pts.shape[0] - 1)]
-
-
 def other_arm_obstacles(layout: BimanualLayout, other_index: int, q_other, spheres: RobotSpheres | None = None, coarse: bool = True) -> list[Primitive]:
     """The non-planning arm at `q_other [7]` as static obstacles (one capsule per link when `coarse`)."""
     kin = PandaKinematics(layout.base_pose(other_index))

@@ -5,25 +5,15 @@
 
 from __future__ import annotations
 
-import importlib
-
 from .scene import DomainRandomizationConfig, TopoBimanualEnv
 from .box_pickup import TopoBoxPickupEnv
+from . import cable_threading, rope_pulling  # noqa: F401  (register their envs)
 
 TASKS: dict[str, str] = {
     "box_pickup": "TopoBoxPickup-v1",
     "cable_threading": "TopoCableThreading-v1",
     "rope_pulling": "TopoRopePulling-v1",
 }
-
-# The rope tasks live in their own modules; a checkout without them still registers Box Pickup.
-for _mod in ("rope_pulling", "cable_threading"):
-    try:
-        importlib.import_module(f"{__name__}.{_mod}")
-    except ModuleNotFoundError as _e:  # only tolerate the module itself being absent
-        if _e.name != f"{__name__}.{_mod}":
-            raise
-
 
 def task_name_of(env) -> str:
     """Short task name (a key of ``TASKS``) of an env, wrapped or not."""

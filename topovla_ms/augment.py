@@ -439,15 +439,11 @@ def continue_task(env, cfg: AugmentConfig, base: BasePolicy, x_plus: Snapshot, h
 
     reached = lambda: bool(tracker.reached(env, idx, targets).all())  # noqa: E731 - the oracle's own test
     res = drive_both(env, targets[0].cpu(), grip[0].cpu(), pos_tol=1e-3, rot_tol=1e-2, max_steps=cfg.continue_steps,
-                     on_step=record, stop=lambda info: not kept_flags[-1] or reached())
+                     on_step=record, stop=lambda info: not kept_flags[-1] or reached(), path_arm=arm)
     ok = reached() and all(kept_flags) and res.info is not None
-    seg = Segment(actions, _arm_path_of(res, env, arm), res.info, subgoal=targets[0, arm, :3].cpu()) if ok else None
+    seg = Segment(actions, res.tcp_path, res.info, subgoal=targets[0, arm, :3].cpu()) if ok else None
     restore(env, x_plus)
     return ("fallback" if ok else "failed"), seg
-
-
-def _arm_path_of(res, env, arm):
-    return res.tcp_path  # drive_both tracks the right arm, the active one in every task
 
 
 def record_segment(env, seg: Segment, start: Snapshot, cfg: AugmentConfig, *, source: str, h_star: int,

@@ -540,12 +540,6 @@ def build_scenario(task: str, source: str = "auto", seed: int = 0) -> Scenario:
         raise ValueError(f"source must be auto, sim or synthetic, got {source!r}")
     if source == "synthetic":
         return SYNTHETIC[task]()
-    if task not in SIM:
-        if source == "sim":
-            raise ValueError(f"no simulator gallery scenario for {task!r} yet (available: {list(SIM)})")
-        sc = SYNTHETIC[task]()
-        sc.notes.append("no simulator scenario for this task yet: synthetic scene")
-        return sc
     try:
         return SIM[task](seed)
     except Exception as e:  # noqa: BLE001 - auto mode falls back, but says why

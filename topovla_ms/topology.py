@@ -178,10 +178,6 @@ def _resolve_chunk(chunk_pairs: int | None, device: torch.device, fused: bool) -
 # --------------------------------------------------------------------------------------------------
 
 
-def _dot(x: Tensor, y: Tensor) -> Tensor:
-    return (x * y).sum(-1)
-
-
 # Every scalar a segment pair needs is a bilinear form of per-point features. Point x_i of a closed
 # polyline with segment s_i = x_{i+1} - x_i has the features
 #     [x (3), s (3), |x|^2, x.s, 1, x cross s (3), |s|^2]

@@ -55,14 +55,10 @@ class LlamaFactoryExportConfig:
 
 
 def default_questions() -> tuple[Callable[[str], str], Callable[[str, int, int], str]]:
-    """The deployed VLM's question texts: `topovla_ms.prompts` if it defines them, else the Qwen adapter's."""
+    """The deployed VLM's question texts (`topovla_ms.prompts`, which every VLM adapter asks too)."""
     from topovla_ms import prompts
 
-    if hasattr(prompts, "hv_question") and hasattr(prompts, "waypoint_question"):
-        return prompts.hv_question, prompts.waypoint_question
-    from topovla_ms.learners.vlm.qwen import hv_question, waypoint_question
-
-    return hv_question, waypoint_question
+    return prompts.hv_question, prompts.waypoint_question
 
 
 def _sharegpt(question: str, answer: str, image: str) -> dict:
