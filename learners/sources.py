@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from topovla_ms.peek import PEEK_KEYS  # noqa: F401  (the fields a PEEK training set needs; train_vlm reads them here)
+
 
 class TensorDictSampler:
     """Uniform random rows of an in-memory TensorDict, with the replay buffer's ``sample()`` interface."""
@@ -232,4 +234,3 @@ def _hv_rows(rgb: torch.Tensor, task: list[int], hv: list[int], h_star: list[int
 
 
 
-PEEK_KEYS = ("peek_paths", "peek_paths_len", "peek_mask", "peek_mask_len")  # topovla_ms.peek.pack_peek's fields

@@ -564,13 +564,38 @@ def test_peek_pack_unpack_and_batch_drawing():
         unpack_peek({"peek_paths": packed["peek_paths"]})
 
 
-def test_question_texts_and_peek_names_through_prompts():
-    from topovla_ms import peek, prompts
+def test_question_texts_and_one_way_prompt_layering():
+    import ast
+    import inspect
+
+    from topovla_ms import peek, prompts, raster
+    from topovla_ms.data import format as fmt
+    from topovla_ms.data import loader
+    from topovla_ms.learners import sources
+    from topovla_ms.learners.vlm import modeling_native
 
     assert "<hv>integer</hv>" in prompts.hv_question("lift the box")
     q = prompts.waypoint_question("lift the box", hv=1, h_star=0)
     assert "h^v = 1" in q and "h^v* = 0" in q and "<wp></wp>" in q and "lift the box" in q
-    assert "TRAJECTORY:" in prompts.peek_question("lift the box")
-    assert prompts.draw_peek is peek.draw_peek and prompts.parse_peek is peek.parse_peek
-    with pytest.raises(AttributeError):
-        prompts.not_a_name  # noqa: B018
+    assert "TRAJECTORY:" in peek.peek_question("lift the box")
+
+    def imported(mod) -> set[str]:
+        names = set()
+        for node in ast.walk(ast.parse(inspect.getsource(mod))):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+                names.update(f"{node.module}.{a.name}" for a in node.names)
+            elif isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+        return names
+
+    # raster <- prompts <- peek: no module imports one above it, and no private name crosses a module
+    assert not {n for n in imported(prompts) if "peek" in n}
+    assert not {n for n in imported(raster) if n.startswith("topovla_ms")}
+    assert not {n for n in imported(peek) if n.startswith("topovla_ms.prompts.") and n.rsplit(".", 1)[1].startswith("_")}
+    assert not hasattr(prompts, "__getattr__") and not hasattr(prompts, "draw_peek")
+    # one PEEK_KEYS (pack_peek's fields) and one prompt-kind enum
+    packed = peek.pack_peek([peek.PeekPrompt((), torch.zeros(0, 2))])
+    assert tuple(packed) == peek.PEEK_KEYS
+    assert loader.PEEK_KEYS is sources.PEEK_KEYS is modeling_native.PEEK_KEYS is peek.PEEK_KEYS
+    assert fmt.PROMPT_KINDS == {k.name.lower(): int(k) for k in prompts.PromptKind}

@@ -180,10 +180,11 @@ class _Prompter:
     policy update (`updates[i]`: one dict per update of env `i`, fields as `report.TrialResult.updates`)."""
 
     def __init__(self, spec: MethodSpec, env: Any, gt_config: dict | None = None):
-        from topovla_ms import prompts
+        from topovla_ms import peek, prompts
 
         self.spec = spec
         self.prompts = prompts
+        self.peek = peek
         self.vlm = None
         if spec.name in VLM_METHODS:
             from topovla_ms.learners.factory import load_policy
@@ -224,7 +225,7 @@ class _Prompter:
             shown = rgb
         elif self.spec.name in PEEK_METHODS:
             paths, mask_points = self.vlm.predict_peek(rgb, instruction)
-            shown = torch.stack([torch.as_tensor(P.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)])
+            shown = torch.stack([torch.as_tensor(self.peek.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)])
         else:
             if self.spec.name == "ours":
                 hv_hat = self.vlm.predict_hv(rgb, instruction).long().cpu().reshape(-1)

@@ -33,21 +33,16 @@ import cv2
 import numpy as np
 import torch
 
-from topovla_ms.prompts import (
-    MAX_TEXT_CHARS,
-    Camera,
-    _as_tensor,
-    _fixed,
-    _image_to_numpy,
-    _like,
-    _SUBPIXEL_SHIFT,
-    _to_pixels,
-    check_waypoints,
-    empty_waypoints,
-    resample_polyline,
-)
+from topovla_ms.prompts import MAX_TEXT_CHARS, Camera, check_waypoints, empty_waypoints, resample_polyline
+from topovla_ms.raster import SUBPIXEL_SHIFT as _SUBPIXEL_SHIFT
+from topovla_ms.raster import as_tensor as _as_tensor
+from topovla_ms.raster import fixed as _fixed
+from topovla_ms.raster import image_to_numpy as _image_to_numpy
+from topovla_ms.raster import like as _like
+from topovla_ms.raster import to_pixels as _to_pixels
 
 __all__ = [
+    "PEEK_KEYS",
     "PeekStyle",
     "DEFAULT_PEEK_STYLE",
     "PeekPrompt",
@@ -414,6 +409,9 @@ def episode_peek_labels(
     """:func:`peek_labels` for every frame of an episode (``T`` prompts)."""
     n = _as_tensor(ee_traj_world, "ee_traj_world").shape[0]
     return [peek_labels(ee_traj_world, object_points_world, camera, t, gripper_closed, cfg) for t in range(n)]
+
+
+PEEK_KEYS = ("peek_paths", "peek_paths_len", "peek_mask", "peek_mask_len")  # the fields of pack_peek, stored per frame
 
 
 def pack_peek(prompts: Sequence[PeekPrompt], max_paths: int = 2, max_path_points: int = 8, max_mask_points: int = 16) -> dict[str, torch.Tensor]:

@@ -26,6 +26,14 @@ import cv2
 import numpy as np
 import torch
 
+from topovla_ms.raster import SUBPIXEL as _SUBPIXEL
+from topovla_ms.raster import SUBPIXEL_SHIFT as _SUBPIXEL_SHIFT
+from topovla_ms.raster import as_tensor as _as_tensor
+from topovla_ms.raster import fixed as _fixed
+from topovla_ms.raster import image_to_numpy as _image_to_numpy
+from topovla_ms.raster import like as _like
+from topovla_ms.raster import to_pixels as _to_pixels
+
 __all__ = [
     "PromptKind",
     "Projection",
@@ -60,24 +68,7 @@ __all__ = [
     "waypoint_question",
 ]
 
-# PEEK lives in topovla_ms.peek (it imports this module); its public names are also reachable here, so
-# `topovla_ms.prompts` is the one namespace callers need for every prompt type.
-_PEEK_NAMES = frozenset(
-    ["PeekStyle", "DEFAULT_PEEK_STYLE", "PeekPrompt", "PeekLabelConfig", "rdp_simplify", "peek_region", "peek_mask",
-     "draw_peek_path", "draw_peek", "draw_peek_batch", "subtrajectory_bounds", "peek_labels", "episode_peek_labels",
-     "pack_peek", "unpack_peek", "format_peek", "parse_peek", "peek_question"]
-)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _PEEK_NAMES:
-        from topovla_ms import peek
-
-        return getattr(peek, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-_SUBPIXEL_SHIFT = 4  # cv2 fixed-point bits: vertices are placed at 1/16 px, not snapped to the grid
-_SUBPIXEL = 1 << _SUBPIXEL_SHIFT
+# PEEK prompts live in topovla_ms.peek, which imports this module (never the other way round).
 
 
 class PromptKind(enum.IntEnum):
@@ -110,19 +101,6 @@ class Projection:
     @property
     def valid(self) -> torch.Tensor:
         return self.in_front & self.in_image
-
-
-def _as_tensor(x: Any, name: str, dtype: torch.dtype | None = None) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        t = x
-    else:
-        try:
-            t = torch.as_tensor(np.asarray(x))
-        except (TypeError, ValueError) as e:
-            raise TypeError(f"{name} must be array-like, got {type(x).__name__}") from e
-    if dtype is not None:
-        t = t.to(dtype)
-    return t
 
 
 def _check_image_size(image_size: Sequence[int]) -> tuple[int, int]:
@@ -570,14 +548,6 @@ class PromptStyle:
 DEFAULT_STYLE = PromptStyle()
 
 
-def _to_pixels(xy: np.ndarray, height: int, width: int) -> np.ndarray:
-    return xy * np.array([width, height], dtype=np.float64) - 0.5
-
-
-def _fixed(points_px: np.ndarray) -> np.ndarray:
-    return np.round(points_px * _SUBPIXEL).astype(np.int32).reshape(-1, 1, 2)
-
-
 def _point_at_arclength(pts: np.ndarray, cum: np.ndarray, s: float) -> np.ndarray:
     i = int(np.clip(np.searchsorted(cum, s, side="right"), 1, len(pts) - 1))
     span = cum[i] - cum[i - 1]
@@ -678,25 +648,6 @@ def _draw_into(out: np.ndarray, waypoints: Any, kind: int | PromptKind, style: P
     if cov is not None:
         alpha = np.round(cov.astype(np.float32) * style.alpha).astype(np.uint8)
         _blend_into(out, alpha, style.color(kind))
-
-
-def _image_to_numpy(image: Any, name: str = "image", batched: bool = False) -> tuple[np.ndarray, torch.Tensor | None]:
-    """uint8 ``[(B,) H, W, 3]`` numpy or torch -> (numpy view/copy, the torch tensor to mirror or None)."""
-    is_torch = isinstance(image, torch.Tensor)
-    arr = image.detach().cpu().numpy() if is_torch else np.asarray(image)
-    nd = 4 if batched else 3
-    if arr.ndim != nd or arr.shape[-1] != 3:
-        want = "[B, H, W, 3]" if batched else "[H, W, 3]"
-        raise ValueError(f"{name} must be uint8 {want}, got shape {tuple(arr.shape)}")
-    if arr.dtype != np.uint8:
-        raise ValueError(f"{name} must be uint8, got {arr.dtype}")
-    return arr, (image if is_torch else None)
-
-
-def _like(arr: np.ndarray, ref: torch.Tensor | None) -> Any:
-    if ref is None:
-        return arr
-    return torch.from_numpy(np.ascontiguousarray(arr)).to(ref.device)
 
 
 def draw_prompt(image: Any, waypoints: Any, kind: int | PromptKind, style: PromptStyle = DEFAULT_STYLE) -> Any:

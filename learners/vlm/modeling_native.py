@@ -37,6 +37,8 @@ from topovla_ms.learners.vlm.configuration_native import (
 )
 from torch import nn
 
+from topovla_ms.peek import PEEK_KEYS
+
 
 def _per_example(x: torch.Tensor | int, b: int, device: torch.device, name: str) -> torch.Tensor:
     """A scalar or ``[B]`` label -> ``long [B]`` (a scalar h* is shared by the whole batch)."""
@@ -207,7 +209,6 @@ class NativeVLMPolicy(_NativeImagePolicy):
         return self.model.predict_waypoints(self._inputs(rgb, instruction), hv, h_star)
 
 
-PEEK_KEYS = ("peek_paths", "peek_paths_len", "peek_mask", "peek_mask_len")
 
 
 def _slot_targets(points: torch.Tensor, lengths: torch.Tensor, slots: int, name: str) -> tuple[torch.Tensor, torch.Tensor]:

@@ -26,11 +26,14 @@ from typing import Any, Iterator, Mapping
 import h5py
 import numpy as np
 
+from topovla_ms.prompts import PromptKind
+
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SOURCES = ("nominal", "correction", "continuation")
-PROMPT_NONE, PROMPT_CORRECTION, PROMPT_CONTINUATION = 0, 1, 2
-PROMPT_KINDS = {"none": PROMPT_NONE, "correction": PROMPT_CORRECTION, "continuation": PROMPT_CONTINUATION}
+# extras/prompt_kind codes: topovla_ms.prompts.PromptKind's values (the one enum), by lower-case name
+PROMPT_NONE, PROMPT_CORRECTION, PROMPT_CONTINUATION = int(PromptKind.NONE), int(PromptKind.CORRECTION), int(PromptKind.CONTINUATION)
+PROMPT_KINDS = {k.name.lower(): int(k) for k in PromptKind}
 TMP_SUFFIX = ".tmp"
 LOCK_FILE = ".manifest.lock"
 

@@ -31,12 +31,11 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from topovla_ms.data.format import SOURCES, Dataset, Episode, EpisodeRecord
-from topovla_ms.peek import DEFAULT_PEEK_STYLE, PeekLabelConfig, PeekStyle, draw_peek_batch, episode_peek_labels, pack_peek
+from topovla_ms.peek import PEEK_KEYS, DEFAULT_PEEK_STYLE, PeekLabelConfig, PeekStyle, draw_peek_batch, episode_peek_labels, pack_peek
 from topovla_ms.prompts import Camera
 
 PromptFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 PROMPT_MODES = ("ours", "peek", "none")
-PEEK_KEYS = ("peek_paths", "peek_paths_len", "peek_mask", "peek_mask_len")
 # flattened action layout (docs/CONTRACTS.md): [left(7), right(7)], the gripper command last per arm
 GRIPPER_DIMS = (6, 13)
 
