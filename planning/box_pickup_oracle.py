@@ -95,3 +95,32 @@ class BoxPickupOracle(ScriptedOracle):
         s = torch.full((u.num_envs, 2), self.controller.cfg.max_step, device=u.device)
         s = torch.where((index == self.subgoal_names.index("insert"))[:, None], torch.full_like(s, self.insert_speed), s)
         return torch.where((index == self.subgoal_names.index("lift"))[:, None], torch.full_like(s, self.lift_speed), s)
+
+
+# ---------------------------------------------------------------------------------------------- task spec
+def planning_world(env, arm: int):
+    """Collision world of the rack, box and the other arm for planning `arm` (env 0)."""
+    from .worlds import box_pickup_world_from_env
+
+    return box_pickup_world_from_env(env, 0, planning_agent=arm)
+
+
+def correction_candidates(env, arm: int, n: int, gen: torch.Generator) -> torch.Tensor:
+    """`[n, 3]` targets in front of the gate, outside the rack post on `arm`'s side (where h^v = 0)."""
+    u = env.unwrapped
+    U = lambda a, b, k: a + (b - a) * torch.rand(k, generator=gen)  # noqa: E731
+    gx, p, zc = float(u.gate_x[0]), float(u.rack_half_width[0]), float(u.rack_height[0])
+    sign = 1.0 if arm == 0 else -1.0
+    return torch.stack([gx - U(0.06, 0.12, n), sign * (p + U(0.07, 0.12, n)), U(0.12, min(zc - 0.04, 0.3), n)], -1)
+
+
+def _spec():
+    from topovla_ms.tasks.spec import TaskSpec
+
+    # correction_orientation stays free: a Box Pickup correction is a detour of the whole arm
+    return TaskSpec(name="box_pickup", env_id="TopoBoxPickup-v1", oracle=BoxPickupOracle, planning_world=planning_world,
+                    correction_candidates=correction_candidates, active_arm=1, perturb_std=0.05, touch_ok=(),
+                    mismatched_starts=True)
+
+
+SPEC = _spec()

@@ -120,3 +120,55 @@ class CableThreadingOracle(ScriptedOracle):
         s = torch.full((index.shape[0], 2), self.fast, device=index.device)
         slow = (index == k["thread"]) | (index == k["left_descend"]) | (index == k["pull"])
         return torch.where(slow[:, None], torch.full_like(s, self.slow), s)
+
+
+# ---------------------------------------------------------------------------------------------- task spec
+def planning_world(env, arm: int):
+    """Collision world of the ring (capsule segments), its post and the other arm for planning `arm` (env 0)."""
+    from .collision import Box
+    from .worlds import ring_primitives, scene_world_from_env
+
+    u = env.unwrapped
+    rc = u.ring_config
+    pose = u.ring.pose.raw_pose[0].cpu()
+    axis = u.ring_axis()[0].cpu()
+    c = pose[:3]
+    prims = ring_primitives(c, axis, rc.radius, rc.tube_radius, rc.num_segments)
+    h = float(c[2] - rc.radius - rc.tube_radius) / 2
+    if h > 0:
+        prims.append(Box((float(c[0]), float(c[1]), h), (rc.post_half_width,) * 2 + (h,), name="ring_post"))
+    return scene_world_from_env(env, prims, 0, planning_agent=arm)
+
+
+def correction_candidates(env, arm: int, n: int, gen: torch.Generator) -> torch.Tensor:
+    """`[n, 3]` TCP targets that translate the held cable so that its *tip* ends 3-7 cm past the ring
+    plane, centred in the ring (the TCP itself stays in front: the tip protrudes ~0.13 m beyond the fingers)."""
+    u = env.unwrapped
+    U = lambda a, b, k: a + (b - a) * torch.rand(k, generator=gen)  # noqa: E731
+    tcp = u.ee_poses()[0, arm, :3].cpu()
+    c = u.ring.pose.raw_pose[0, :3].cpu()
+    axis = u.ring_axis()[0].cpu()
+    tip = u.cable.link_poses()[0, -1, :3].cpu()
+    along = float((tip - c) @ axis)
+    side = -1.0 if along > 0 else 1.0  # toward the other side of the ring plane
+    lateral = (tip - c) - along * axis
+    depth = U(0.03, 0.07, n)[:, None]
+    return tcp + (side * depth - along) * axis - lateral + 0.005 * torch.randn(n, 3, generator=gen)
+
+
+def correction_orientation(env, arm: int) -> torch.Tensor:
+    """The current TCP orientation: the held tip is pushed along the ring axis, and turning the gripper
+    would swing the cable."""
+    return env.unwrapped.ee_poses()[0, arm, 3:].cpu().clone()
+
+
+def _spec():
+    from topovla_ms.tasks.spec import TaskSpec
+
+    return TaskSpec(name="cable_threading", env_id="TopoCableThreading-v1", oracle=CableThreadingOracle,
+                    planning_world=planning_world, correction_candidates=correction_candidates,
+                    correction_orientation=correction_orientation, active_arm=1, perturb_std=0.03,
+                    touch_ok=("cable",), mismatched_starts=False)
+
+
+SPEC = _spec()

@@ -195,3 +195,23 @@ class RopePullingOracle(ScriptedOracle):
         if finish.any():
             self._index = torch.where(finish, torch.full_like(self._index, len(self.subgoal_names)), self._index)
         return super().act(env)
+
+
+# ---------------------------------------------------------------------------------------------- task spec
+def planning_world(env, arm: int):
+    """Collision world of the static scene and the other arm for planning `arm` (env 0; the rope is not an obstacle)."""
+    from .worlds import scene_world_from_env
+
+    return scene_world_from_env(env, [], 0, planning_agent=arm)
+
+
+def _spec():
+    from topovla_ms.tasks.spec import TaskSpec
+
+    # no task-informed correction targets (only the random ones), free orientation
+    return TaskSpec(name="rope_pulling", env_id="TopoRopePulling-v1", oracle=RopePullingOracle,
+                    planning_world=planning_world, active_arm=1, perturb_std=0.04, touch_ok=("rope",),
+                    mismatched_starts=False)
+
+
+SPEC = _spec()

@@ -36,13 +36,6 @@ from mani_skill.utils import gym_utils
 
 from topovla_ms.config import load_config, to_dict
 
-# Per task: which arm Algorithm 1 perturbs and corrects, its perturbation scale (m), and scene actors
-# the arm may legitimately touch (the cable it holds).
-TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    "box_pickup": dict(active_arm=1, perturb_std=0.05, touch_ok=()),
-    "cable_threading": dict(active_arm=1, perturb_std=0.03, touch_ok=("cable",)),
-    "rope_pulling": dict(active_arm=1, perturb_std=0.04, touch_ok=("rope",)),
-}
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
 
 
@@ -63,8 +56,8 @@ class AugmentConfig:
     oracle_noise: float = 0.05  # action noise of the oracle standing in for pi_base
     max_steps: int | None = None  # per nominal rollout; None: the env's limit
     perturb_every: int = 10  # perturb every k-th state of the nominal rollout
-    perturb_std: float | None = None  # m; None: TASK_DEFAULTS
-    active_arm: int | None = None  # None: TASK_DEFAULTS
+    perturb_std: float | None = None  # m; None: the task's (TaskSpec.perturb_std)
+    active_arm: int | None = None  # None: the task's (TaskSpec.active_arm)
     perturb_steps: int = 25
     perturb_tol: float = 0.02  # m: a perturbation target not reached this closely counts as unreachable
     contact_tol: float = 2e-3  # m of interpenetration that counts as a collision
@@ -80,7 +73,7 @@ class AugmentConfig:
     torch_threads: int = 1
     continue_steps: int = 60
     max_corrections_per_episode: int = 3
-    mismatch_prob: float = 0.5  # Box Pickup: probability of an h^v_0 = 1 start
+    mismatch_prob: float = 0.5  # tasks with mismatched starts (TaskSpec.mismatched_starts): P(h^v_0 != h*)
     image_size: tuple[int, int] = (224, 224)
     sim_backend: str = "physx_cpu"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -99,9 +92,17 @@ class AugmentConfig:
         if self.policy != "oracle" and not Path(self.policy).exists():
             raise FileNotFoundError(f"policy checkpoint {self.policy} not found (or use policy='oracle')")
 
+    @property
+    def spec(self):
+        """The task's :class:`~topovla_ms.tasks.TaskSpec`."""
+        from topovla_ms.tasks import task_spec
+
+        return task_spec(self.task)
+
     def task_default(self, key: str) -> Any:
+        """This config's ``key`` where set, else the task's (``active_arm``, ``perturb_std``, ``touch_ok``)."""
         v = getattr(self, key, None)
-        return TASK_DEFAULTS[self.task][key] if v is None else v
+        return getattr(self.spec, key) if v is None else v
 
 
 @dataclass
@@ -137,20 +138,11 @@ class AugmentCounts:
 
 # ---------------------------------------------------------------------------------------------- env helpers
 def make_env(cfg: AugmentConfig):
-    import gymnasium as gym
+    from topovla_ms.tasks import make_env as make_task_env
 
-    from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
-    from topovla_ms.tasks import TASKS
-
-    H, W = cfg.image_size
-    kwargs = dict(num_envs=1, obs_mode="none", sim_backend=cfg.sim_backend, camera_width=int(W), camera_height=int(H))
-    if cfg.task == "box_pickup":
-        kwargs["mismatch_prob"] = cfg.mismatch_prob
+    kwargs: dict[str, Any] = dict(num_envs=1, obs_mode="none", sim_backend=cfg.sim_backend)
     kwargs.update(cfg.env_kwargs)
-    env = gym.make(TASKS[cfg.task], **kwargs)
-    if isinstance(env.action_space, gym.spaces.Dict):
-        env = FlattenActionSpaceWrapper(env)
-    return env
+    return make_task_env(cfg.task, image_size=cfg.image_size, mismatch_prob=cfg.mismatch_prob, **kwargs)
 
 
 @dataclass
@@ -279,63 +271,34 @@ def perturb_state(env, cfg: AugmentConfig, gen: torch.Generator) -> tuple[bool, 
 
 
 def planning_world(env, arm: int):
-    """The sphere/primitive collision world of the current scene for planning `arm`."""
-    from topovla_ms.planning.collision import Box
-    from topovla_ms.planning.worlds import box_pickup_world_from_env, ring_primitives, scene_world_from_env
+    """The sphere/primitive collision world of the current scene for planning `arm` (the task's hook)."""
+    from topovla_ms.tasks import task_name_of, task_spec
 
-    u = env.unwrapped
-    name = u.task_name
-    if name == "box_pickup":
-        return box_pickup_world_from_env(env, 0, planning_agent=arm)
-    if name == "cable_threading":
-        rc = u.ring_config
-        pose = u.ring.pose.raw_pose[0].cpu()
-        axis = u.ring_axis()[0].cpu()
-        c = pose[:3]
-        prims = ring_primitives(c, axis, rc.radius, rc.tube_radius, rc.num_segments)
-        h = float(c[2] - rc.radius - rc.tube_radius) / 2
-        if h > 0:
-            prims.append(Box((float(c[0]), float(c[1]), h), (rc.post_half_width,) * 2 + (h,), name="ring_post"))
-        return scene_world_from_env(env, prims, 0, planning_agent=arm)
-    return scene_world_from_env(env, [], 0, planning_agent=arm)
+    return task_spec(task_name_of(env)).planning_world(env, arm)
 
 
 def candidate_targets(env, arm: int, cfg: AugmentConfig, gen: torch.Generator) -> torch.Tensor:
-    """`[N, 3]` Cartesian targets: around the active TCP, and (half) where the task's h* region lies."""
+    """`[N, 3]` Cartesian targets: around the active TCP, and (the rest) where the task's h* region lies
+    (`TaskSpec.correction_candidates`)."""
+    from topovla_ms.tasks import task_name_of, task_spec
+
     u = env.unwrapped
     tcp = u.ee_poses()[0, arm, :3].cpu()
     n_rand = (cfg.num_candidates + 1) // 2 if cfg.num_random_candidates is None else min(cfg.num_random_candidates, cfg.num_candidates)
     out = [tcp + cfg.candidate_std * torch.randn(n_rand, 3, generator=gen)]
     n_hint = cfg.num_candidates - n_rand
-    U = lambda a, b, n: a + (b - a) * torch.rand(n, generator=gen)  # noqa: E731
-    if n_hint > 0 and u.task_name == "box_pickup":
-        gx, p, zc = float(u.gate_x[0]), float(u.rack_half_width[0]), float(u.rack_height[0])
-        sign = 1.0 if arm == 0 else -1.0
-        out.append(torch.stack([gx - U(0.06, 0.12, n_hint), sign * (p + U(0.07, 0.12, n_hint)), U(0.12, min(zc - 0.04, 0.3), n_hint)], -1))
-    elif n_hint > 0 and u.task_name == "cable_threading":
-        # translate the held cable so that its *tip* ends 3-7 cm past the ring plane, centred in the ring
-        # (the TCP itself stays in front: the tip protrudes ~0.13 m beyond the fingers)
-        c = u.ring.pose.raw_pose[0, :3].cpu()
-        axis = u.ring_axis()[0].cpu()
-        tip = u.cable.link_poses()[0, -1, :3].cpu()
-        along = float((tip - c) @ axis)
-        side = -1.0 if along > 0 else 1.0  # toward the other side of the ring plane
-        lateral = (tip - c) - along * axis
-        depth = U(0.03, 0.07, n_hint)[:, None]
-        out.append(tcp + (side * depth - along) * axis - lateral + 0.005 * torch.randn(n_hint, 3, generator=gen))
+    if n_hint > 0:
+        out.append(task_spec(task_name_of(env)).correction_candidates(env, arm, n_hint, gen).to(tcp.dtype))
     pts = torch.cat(out)
     pts[:, 2] = pts[:, 2].clamp_min(0.03)
     return pts
 
 
 def candidate_orientation(env, arm: int) -> torch.Tensor | None:
-    """Target TCP orientation of the candidates: None (free) for Box Pickup, whose correction is a detour
-    of the whole arm; the current one for Cable Threading, where the held tip is pushed along the ring
-    axis and turning the gripper would swing the cable."""
-    u = env.unwrapped
-    if u.task_name == "cable_threading":
-        return u.ee_poses()[0, arm, 3:].cpu().clone()
-    return None
+    """Target TCP orientation of the candidates (`TaskSpec.correction_orientation`): None leaves it free."""
+    from topovla_ms.tasks import task_name_of, task_spec
+
+    return task_spec(task_name_of(env)).correction_orientation(env, arm)
 
 
 @dataclass
@@ -602,7 +565,7 @@ def _add(writer, ep, meta: dict) -> None:
 # ---------------------------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML with AugmentConfig fields")
-    p.add_argument("--task", help="box_pickup | cable_threading | rope_pulling")
+    p.add_argument("--task", help="a task name (a key of topovla_ms.tasks.TASKS)")
     p.add_argument("--policy", help="VLA checkpoint, or 'oracle'")
     p.add_argument("--out", help="dataset folder for D_corr / D_cont")
     p.add_argument("--episodes", type=int)

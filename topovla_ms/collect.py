@@ -65,23 +65,12 @@ def dataset_key(cfg: CollectConfig) -> dict:
 
 def make_env(cfg: CollectConfig):
     """`gym.make` the task env for recording (one CPU env, flat action space)."""
-    import gymnasium as gym
+    from topovla_ms.tasks import make_env as make_task_env
 
-    from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
-    from topovla_ms.tasks import TASKS
-
-    if cfg.task not in TASKS:
-        raise ValueError(f"unknown task {cfg.task!r}; known: {sorted(TASKS)}")
-    H, W = cfg.image_size
-    kwargs = dict(
-        num_envs=1, obs_mode=cfg.obs_mode, sim_backend=cfg.sim_backend, camera_width=int(W), camera_height=int(H),
-        domain_randomization=bool(cfg.domain_randomization),
-    )
+    kwargs: dict[str, Any] = dict(num_envs=1, obs_mode=cfg.obs_mode, sim_backend=cfg.sim_backend,
+                                  domain_randomization=bool(cfg.domain_randomization))
     kwargs.update(cfg.env_kwargs)
-    env = gym.make(TASKS[cfg.task], **kwargs)
-    if isinstance(env.action_space, gym.spaces.Dict):
-        env = FlattenActionSpaceWrapper(env)
-    return env
+    return make_task_env(cfg.task, image_size=cfg.image_size, **kwargs)
 
 
 def make_oracle(env):
@@ -191,7 +180,7 @@ def format_summary(s: CollectSummary) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="YAML preset (configs/collect/*.yaml); flags override it")
-    p.add_argument("--task", default=None, help="box_pickup | cable_threading | rope_pulling")
+    p.add_argument("--task", default=None, help="a task name (a key of topovla_ms.tasks.TASKS)")
     p.add_argument("--episodes", type=int, default=None, help="number of episodes (indices 0..N-1)")
     p.add_argument("--out", default=None, help="dataset folder")
     p.add_argument("--seed", type=int, default=None, help="base seed: episode i uses seed + i")

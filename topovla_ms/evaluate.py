@@ -94,7 +94,7 @@ class EvalConfig:
     trials: int = 10
     split: str = "val"  # "val" (tuning) or "test" (reported runs); seed blocks in topovla_ms.splits
     seed: int | None = None  # first trial seed; None: the split's first (val 100,000, test 2,000,000)
-    mismatch_prob: float = 0.5  # share of starts with h^v_0 != h* (Box Pickup)
+    mismatch_prob: float = 0.5  # share of starts with h^v_0 != h* (tasks with TaskSpec.mismatched_starts)
     max_steps: int | None = None  # env steps per trial; None: the env's own limit
     sim_backend: str = "physx_cpu"
     num_envs: int = 1  # > 1 only on physx_cuda
@@ -152,9 +152,9 @@ def make_env(cfg: EvalConfig, num_envs: int = 1):
     from topovla_ms.collect import CollectConfig
     from topovla_ms.collect import make_env as make_task_env
 
-    kwargs: dict[str, Any] = {"num_envs": int(num_envs)}
-    if cfg.task == "box_pickup":
-        kwargs["mismatch_prob"] = cfg.mismatch_prob
+    from topovla_ms.tasks import task_spec
+
+    kwargs: dict[str, Any] = {"num_envs": int(num_envs), **task_spec(cfg.task).env_kwargs(cfg.mismatch_prob)}
     if cfg.max_steps is not None:
         kwargs["max_episode_steps"] = int(cfg.max_steps)
     kwargs.update(cfg.env_kwargs)
@@ -265,10 +265,9 @@ def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoint
     the active TCP to the subgoal a scripted oracle would pursue from this state (what `ours-gt` falls back
     to). Read-only: the oracle is reset at the current state, the simulator is not stepped. None elsewhere or
     where the drawn prompt is empty."""
-    from topovla_ms.augment import TASK_DEFAULTS
     from topovla_ms.planning.oracle import make_oracle
     from topovla_ms.prompts import Camera, continuation_waypoints
-    from topovla_ms.tasks import task_name_of
+    from topovla_ms.tasks import task_name_of, task_spec
     from topovla_ms.vlm_eval import polyline_error_px
 
     out: list[float | None] = [None] * len(waypoints)
@@ -276,7 +275,7 @@ def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoint
     u = env.unwrapped
     if not due or not (hasattr(u, "ee_poses") and hasattr(u, "scene_camera_params")):
         return out  # nothing due, or no privileged geometry (a simulator-free stand-in env)
-    arm = TASK_DEFAULTS[task_name_of(env)]["active_arm"]
+    arm = task_spec(task_name_of(env)).active_arm
     tracker = make_oracle(env)
     tracker.reset(env)
     goal = tracker.next_subgoal_targets(env)[:, arm, :3].cpu().double()

@@ -37,7 +37,6 @@ from topovla_ms.prompts import (
     resample_polyline,
 )
 
-TASK_NAMES = ("box_pickup", "cable_threading", "rope_pulling")
 # The scene camera of topovla_ms.tasks.scene.TopoBimanualEnv (kept here so synthetic mode needs no SAPIEN).
 SCENE_EYE, SCENE_TARGET, SCENE_FOV, SCENE_SIZE = (1.05, -0.55, 0.85), (0.35, 0.0, 0.1), 0.95, (224, 224)
 
@@ -348,13 +347,11 @@ SYNTHETIC: dict[str, Callable[[], Scenario]] = {
 
 
 @contextmanager
-def _sim_env(env_id: str):
+def _sim_env(task: str):
     """One single-env instance of a registered task (state obs: the gallery renders the scene camera itself)."""
-    import gymnasium as gym
+    from topovla_ms.tasks import make_env
 
-    import topovla_ms.tasks  # noqa: F401  (registers the envs)
-
-    env = gym.make(env_id, obs_mode="state", num_envs=1)
+    env = make_env(task, obs_mode="state", num_envs=1, flatten=False)
     try:
         yield env
     finally:
@@ -426,7 +423,7 @@ def _next_subgoal_arrow(env, oracle) -> tuple[torch.Tensor, torch.Tensor, int]:
 
 
 def _sim_box(seed: int) -> Scenario:
-    with _sim_env("TopoBoxPickup-v1") as env:
+    with _sim_env("box_pickup") as env:
         u = env.unwrapped
 
         def snapshot(mismatch: bool, s: int):
@@ -470,7 +467,7 @@ def _sim_cable(seed: int) -> Scenario:
     """The real start (tip before the ring: h^v = 0, h* = 1) and the oracle's own threading and hand-over."""
     from topovla_ms.planning.oracle import make_oracle
 
-    with _sim_env("TopoCableThreading-v1") as env:
+    with _sim_env("cable_threading") as env:
         u = env.unwrapped
         oracle = make_oracle(env)
         names = oracle.subgoal_names
@@ -506,7 +503,7 @@ def _sim_rope(seed: int) -> Scenario:
     """The real start (h^v = h* = 0) and the oracle's first pull cycle."""
     from topovla_ms.planning.oracle import make_oracle
 
-    with _sim_env("TopoRopePulling-v1") as env:
+    with _sim_env("rope_pulling") as env:
         u = env.unwrapped
         env.reset(seed=seed)
         img, cam = _observe(u)
@@ -587,7 +584,7 @@ def render_scenario(sc: Scenario, peek_t: int = 0) -> list[dict]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("docs/prompts"), help="output folder (default docs/prompts)")
-    parser.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), choices=list(TASK_NAMES))
+    parser.add_argument("--tasks", nargs="+", default=list(SYNTHETIC), choices=list(SYNTHETIC))
     parser.add_argument("--source", choices=("auto", "sim", "synthetic"), default="auto",
                         help="scenes from the simulator, the synthetic renderer, or sim where available (default)")
     parser.add_argument("--seed", type=int, default=0, help="first env seed tried for simulator scenes")

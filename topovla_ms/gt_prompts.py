@@ -46,7 +46,7 @@ class GTPromptConfig:
     num_candidates: int = 6  # CorrectSignature candidate targets per plan
     rrt: dict[str, Any] = field(default_factory=dict)  # JTRRTConfig overrides, e.g. {"time_limit_s": 1.0}
     retry_after: int = 3  # policy updates before a failed plan is tried again (planning costs seconds)
-    active_arm: int | None = None  # None: the task's (augment.TASK_DEFAULTS)
+    active_arm: int | None = None  # None: the task's (TaskSpec.active_arm)
 
     def __post_init__(self) -> None:
         if self.num_candidates < 1:
@@ -66,8 +66,8 @@ class GroundTruthPrompter:
 
     def __init__(self, env: Any, config: GTPromptConfig | None = None,
                  waypoint_config: WaypointConfig | None = None):
-        from topovla_ms.augment import TASK_DEFAULTS, AugmentConfig
-        from topovla_ms.tasks import task_name_of
+        from topovla_ms.augment import AugmentConfig
+        from topovla_ms.tasks import task_name_of, task_spec
 
         u = env.unwrapped
         if u.num_envs != 1:
@@ -77,7 +77,7 @@ class GroundTruthPrompter:
             raise ValueError(f"GroundTruthPrompter needs the CPU simulator (contact checks), got device {u.device}")
         self.task = task_name_of(env)
         self.config = config or GTPromptConfig()
-        self.arm = self.config.active_arm if self.config.active_arm is not None else TASK_DEFAULTS[self.task]["active_arm"]
+        self.arm = self.config.active_arm if self.config.active_arm is not None else task_spec(self.task).active_arm
         self.augment_config = AugmentConfig(task=self.task, num_candidates=self.config.num_candidates,
                                             rrt=dict(self.config.rrt), active_arm=self.arm, progress=False)
         self.waypoint_config = waypoint_config or WaypointConfig()

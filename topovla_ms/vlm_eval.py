@@ -144,11 +144,6 @@ def _hold_grippers(env: Any) -> torch.Tensor:
     return torch.where(fingers > 0.9 * PANDA_OPEN_WIDTH, 1.0, -1.0)
 
 
-def supports_mismatch(env: Any) -> bool:
-    """Whether the task has a mismatched-start reset option (`options["mismatch"]`, Box Pickup)."""
-    return hasattr(env.unwrapped, "mismatch_prob")
-
-
 def sample_configurations(
     task: str,
     n: int,
@@ -201,7 +196,7 @@ def sample_configurations(
         return out
     env = env_factory(cfg)
     try:
-        mismatch_ok = supports_mismatch(env)
+        mismatch_ok = task_has_mismatched_starts(task)
         if cfg.mismatch_prob and not mismatch_ok:
             raise ValueError(f"task {task!r} has no mismatched-start option; pass mismatch_prob=None (or 0) and "
                              "use oracle_steps/random_steps to reach its other signatures")
@@ -799,20 +794,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def task_has_mismatched_starts(task: str) -> bool:
-    """Whether the task's env takes `mismatch_prob` (read from its class, no env is built)."""
-    import inspect
+    """Whether the task has mismatched starts (`mismatch_prob`, reset option `mismatch`): its TaskSpec says."""
+    from topovla_ms.tasks import task_spec
 
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    from topovla_ms.tasks import TASKS
-
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
-    return "mismatch_prob" in inspect.signature(REGISTERED_ENVS[TASKS[task]].cls.__init__).parameters
+    return task_spec(task).mismatched_starts
 
 
 def default_mismatch_prob(task: str) -> float | None:
-    """0.5 for tasks with a mismatched-start option (Box Pickup), None for the others."""
+    """0.5 for tasks with mismatched starts, None for the others."""
     return 0.5 if task_has_mismatched_starts(task) else None
 
 

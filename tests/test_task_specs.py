@@ -1,0 +1,124 @@
+"""Contract test over every registered task (ManiSkill's tests/test_envs.py runs one check over every env id):
+its TaskSpec is consistent with its env class and oracle, the stage modules branch on no task name, and
+(sim) the env built by the one factory answers every planning hook Algorithm 1 calls."""
+
+from __future__ import annotations
+
+import inspect
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+import topovla_ms.tasks as tasks
+from topovla_ms.tasks import TASKS, TaskSpec, task_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGE_MODULES = ("augment.py", "evaluate.py", "vlm_eval.py", "gallery.py", "collect.py")
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_spec_matches_its_env_and_oracle(name):
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from topovla_ms.planning.oracle import ORACLES, ScriptedOracle
+
+    spec = task_spec(name)
+    assert isinstance(spec, TaskSpec) and spec.name == name and spec.env_id == TASKS[name]
+    with pytest.raises(AttributeError):  # frozen
+        spec.active_arm = 0  # type: ignore[misc]
+    cls = REGISTERED_ENVS[spec.env_id].cls
+    assert cls.task_name == name
+    # "can starts be mismatched?" has one answer: the spec, and it agrees with what the env accepts
+    assert spec.mismatched_starts == ("mismatch_prob" in inspect.signature(cls.__init__).parameters)
+    assert spec.env_kwargs(0.3) == ({"mismatch_prob": 0.3} if spec.mismatched_starts else {})
+    assert spec.env_kwargs(None) == {}
+    assert ORACLES[name] is spec.oracle and issubclass(spec.oracle, ScriptedOracle)
+    assert spec.active_arm in (0, 1) and spec.perturb_std > 0
+    assert all(isinstance(a, str) and a for a in spec.touch_ok)
+    for hook, arity in (("planning_world", 2), ("correction_candidates", 4), ("correction_orientation", 2)):
+        assert len(inspect.signature(getattr(spec, hook)).parameters) == arity, hook
+
+
+def test_unknown_task_and_bad_spec_are_errors():
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        task_spec("nope")
+    with pytest.raises(ValueError, match="active_arm"):
+        TaskSpec(name="x", env_id="X-v1", oracle=object, planning_world=lambda e, a: None, active_arm=2)
+    with pytest.raises(ValueError, match="perturb_std"):
+        TaskSpec(name="x", env_id="X-v1", oracle=object, planning_world=lambda e, a: None, perturb_std=0.0)
+
+
+def test_no_task_names_in_the_stage_modules():
+    """Knowledge of a task lives in its spec: no stage compares a task name or knows an env id."""
+    names = "|".join(sorted(TASKS))
+    compare = re.compile(rf"""(==|!=|\bin)\s*\(?\s*["']({names})["']|["']({names})["']\s*(==|!=)""")
+    env_ids = re.compile("|".join(re.escape(e) for e in TASKS.values()))
+    for mod in STAGE_MODULES:
+        src = (ROOT / "topovla_ms" / mod).read_text()
+        assert not compare.search(src), f"{mod}: {compare.search(src).group(0)}"
+        assert not env_ids.search(src), f"{mod}: {env_ids.search(src).group(0)}"
+        assert "TASK_DEFAULTS" not in src and "mismatch_prob\" in inspect" not in src
+
+
+class _FakeBoxEnv:
+    """Just what Box Pickup's correction_candidates reads (no SAPIEN)."""
+
+    task_name = "box_pickup"
+
+    def __init__(self):
+        self.unwrapped = self
+        self.gate_x = torch.tensor([0.45])
+        self.rack_half_width = torch.tensor([0.12])
+        self.rack_height = torch.tensor([0.35])
+
+    def ee_poses(self):
+        p = torch.zeros(1, 2, 7)
+        p[0, :, 3] = 1.0
+        p[0, 1, :3] = torch.tensor([0.5, 0.0, 0.2])
+        return p
+
+
+def test_candidate_targets_use_the_task_hook_and_are_seed_deterministic():
+    from topovla_ms.augment import AugmentConfig, candidate_orientation, candidate_targets
+
+    env, arm = _FakeBoxEnv(), 1
+    cfg = AugmentConfig(task="box_pickup", num_candidates=6)
+    a = candidate_targets(env, arm, cfg, torch.Generator().manual_seed(0))
+    b = candidate_targets(env, arm, cfg, torch.Generator().manual_seed(0))
+    assert a.shape == (6, 3) and torch.equal(a, b)
+    hint = a[3:]  # the task-informed half: in front of the gate, outside the right post, below the rack top
+    assert (hint[:, 0] <= 0.45 - 0.06 + 1e-6).all() and (hint[:, 0] >= 0.45 - 0.12 - 1e-6).all()
+    assert (hint[:, 1] <= -(0.12 + 0.07) + 1e-6).all() and (hint[:, 1] >= -(0.12 + 0.12) - 1e-6).all()
+    assert (hint[:, 2] >= 0.12 - 1e-6).all() and (hint[:, 2] <= 0.3 + 1e-6).all()
+    assert candidate_orientation(env, arm) is None
+    assert AugmentConfig(task="box_pickup").task_default("perturb_std") == task_spec("box_pickup").perturb_std
+    assert AugmentConfig(task="box_pickup", perturb_std=0.2).task_default("perturb_std") == 0.2
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_env_from_the_one_factory_answers_every_planning_hook(name):
+    from topovla_ms.planning.collision import CollisionWorld
+    from topovla_ms.planning.kinematics import PandaKinematics
+
+    spec = task_spec(name)
+    env = tasks.make_env(name, num_envs=1, obs_mode="none", sim_backend="physx_cpu", image_size=(32, 32), mismatch_prob=0.5)
+    try:
+        assert env.action_space.shape == (14,)  # flat [left(7), right(7)]
+        if spec.mismatched_starts:
+            assert env.unwrapped.mismatch_prob == 0.5
+        env.reset(seed=3)
+        world, kin = spec.planning_world(env, spec.active_arm)
+        assert isinstance(world, CollisionWorld) and isinstance(kin, PandaKinematics)
+        c = spec.correction_candidates(env, spec.active_arm, 3, torch.Generator().manual_seed(0))
+        assert c.ndim == 2 and c.shape[1] == 3 and c.shape[0] <= 3 and torch.isfinite(c).all()
+        q = spec.correction_orientation(env, spec.active_arm)
+        assert q is None or (q.shape == (4,) and abs(float(q.norm()) - 1) < 1e-4)
+        oracle = spec.oracle()
+        oracle.reset(env)
+        _, _, _, _, info = env.step(oracle.act(env))
+        assert "hv" in info
+    finally:
+        env.close()
