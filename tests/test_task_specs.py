@@ -122,3 +122,50 @@ def test_env_from_the_one_factory_answers_every_planning_hook(name):
         assert "hv" in info
     finally:
         env.close()
+
+
+@pytest.fixture
+def fourth_task(monkeypatch):
+    """Register tests/_fourth_task.py's task by its one registry line (undone after the test)."""
+    import _fourth_task as mod
+    monkeypatch.setitem(tasks._REGISTRY, mod.NAME, (mod.ENV_ID, "_fourth_task"))
+    monkeypatch.setitem(tasks.TASKS, mod.NAME, mod.ENV_ID)
+    return mod
+
+
+@pytest.mark.sim
+def test_a_fourth_task_runs_collect_planning_hooks_and_an_evaluation_trial(fourth_task, tmp_path):
+    """Adding a task: two files (here one test module) and a registry line; the stages run it unchanged."""
+    from topovla_ms import augment as A
+    from topovla_ms.collect import CollectConfig, collect
+    from topovla_ms.data.format import read_episode
+    from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
+    from topovla_ms.planning.collision import CollisionWorld
+
+    name = fourth_task.NAME
+    spec = task_spec(name)
+    assert spec is fourth_task.SPEC and spec.active_arm == 0
+    s = collect(CollectConfig(task=name, out=str(tmp_path / "d"), episodes=1, image_size=(32, 32), max_steps=5,
+                              keep_failed=True, progress=False))
+    ep = read_episode(tmp_path / "d" / "ep_000000.h5")
+    assert s.attempted == 1 and ep.env_id == fourth_task.ENV_ID and ep.actions.shape == (5, 14)
+
+    cfg = A.AugmentConfig(task=name, image_size=(32, 32), num_candidates=4, mismatch_prob=1.0, progress=False)
+    env = A.make_env(cfg)
+    try:
+        assert env.unwrapped.mismatch_prob == 1.0 and cfg.task_default("active_arm") == 0
+        env.reset(seed=1)
+        world, _ = A.planning_world(env, 0)
+        t = A.candidate_targets(env, 0, cfg, torch.Generator().manual_seed(0))
+        assert isinstance(world, CollisionWorld) and t.shape == (4, 3)
+        assert (t[2:, 1] > 0).all()  # the task-informed half lies on the active (left, +y) arm's side
+        assert A.candidate_orientation(env, 0) is None
+    finally:
+        env.close()
+
+    res = evaluate(EvalConfig(task=name, trials=1, seed=7, max_steps=5, image_size=32, videos=0),
+                   [MethodSpec("oracle")], tmp_path / "eval", progress=False)
+    from topovla_ms.report import load_trials
+
+    (trial,) = load_trials(res["json"])
+    assert trial.task == name and trial.method == "oracle" and trial.seed == 7
