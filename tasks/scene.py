@@ -606,6 +606,49 @@ class TopoBimanualEnv(BaseEnv):
         params = self.scene.sensors["scene_camera"].get_params()
         return dict(intrinsic_cv=params["intrinsic_cv"].float(), extrinsic_cv=params["extrinsic_cv"].float())
 
+    # ------------------------------------------------------------------ state and contacts (Algorithm 1)
+    def snapshot_state(self) -> tuple[dict, torch.Tensor]:
+        """``(state dict, elapsed steps [B])``: what :meth:`restore_state` needs to return to this state."""
+        return self.get_state_dict(), self._elapsed_steps.clone()
+
+    def restore_state(self, state: dict, elapsed_steps: torch.Tensor) -> dict:
+        """Set the sim state and the step counter back; returns the restored state's ``info`` (h^v etc.)."""
+        self.set_state_dict(state)
+        self._elapsed_steps[...] = elapsed_steps
+        return self.evaluate()
+
+    def _component_ids(self, names: Sequence[str]) -> set[int]:
+        """ids of the PhysX bodies of the actors / articulations named (env attributes; absent names skipped)."""
+        ids: set[int] = set()
+        for n in names:
+            obj = getattr(self, n, None)
+            if obj is None:
+                continue
+            obj = getattr(obj, "articulation", obj)
+            links = obj.get_links() if hasattr(obj, "get_links") else [obj]
+            for link in links:
+                ids |= {id(c) for c in getattr(link, "_objs", [])}
+        return ids
+
+    def arm_contacts(self, arm: int, touch_ok: Sequence[str] = (), penetration_tol: float = 2e-3) -> list[tuple[str, str, float]]:
+        """``(body, body, separation)`` of contacts of ``arm``'s links with anything but the actors named in
+        ``touch_ok`` (env attributes), penetrating deeper than ``penetration_tol`` m, in the current CPU-sim
+        state (after a step)."""
+        own = {id(c) for link in self.agent.agents[arm].robot.get_links() for c in link._objs}
+        ok = self._component_ids(touch_ok)
+        out = []
+        for c in self.scene.px.get_contacts():
+            mine = [id(b) in own for b in c.bodies]
+            if mine[0] == mine[1]:
+                continue
+            other = c.bodies[1] if mine[0] else c.bodies[0]
+            if id(other) in ok:
+                continue
+            sep = min((p.separation for p in c.points), default=0.0)
+            if sep < -penetration_tol:
+                out.append((str(c.bodies[0].entity.name), str(c.bodies[1].entity.name), float(sep)))
+        return out
+
     def render_scene_rgb(self) -> torch.Tensor:
         """Render only the scene camera now: ``uint8 [B, H, W, 3]``."""
         cam = self.scene.sensors["scene_camera"]

@@ -116,10 +116,17 @@ def test_env_from_the_one_factory_answers_every_planning_hook(name):
         assert c.ndim == 2 and c.shape[1] == 3 and c.shape[0] <= 3 and torch.isfinite(c).all()
         q = spec.correction_orientation(env, spec.active_arm)
         assert q is None or (q.shape == (4,) and abs(float(q.norm()) - 1) < 1e-4)
+        u = env.unwrapped
+        state, elapsed = u.snapshot_state()
+        ee0 = u.ee_poses().clone()
         oracle = spec.oracle()
         oracle.reset(env)
         _, _, _, _, info = env.step(oracle.act(env))
-        assert "hv" in info
+        assert "hv" in info and int(u.elapsed_steps[0]) == int(elapsed[0]) + 1
+        assert isinstance(u.arm_contacts(spec.active_arm, spec.touch_ok), list)
+        back = u.restore_state(state, elapsed)  # snapshot/restore are env methods: the same state again
+        assert int(u.elapsed_steps[0]) == int(elapsed[0]) and "hv" in back
+        assert torch.allclose(u.ee_poses(), ee0, atol=1e-5)
     finally:
         env.close()
 

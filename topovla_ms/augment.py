@@ -155,49 +155,19 @@ class Snapshot:
 
 
 def snapshot(env, **extras) -> Snapshot:
-    u = env.unwrapped
-    return Snapshot(u.get_state_dict(), u._elapsed_steps.clone(), {k: copy.deepcopy(v) for k, v in extras.items()})
+    """The env's state (`TopoBimanualEnv.snapshot_state`) plus deep copies of `extras` (policy state)."""
+    state, elapsed = env.unwrapped.snapshot_state()
+    return Snapshot(state, elapsed, {k: copy.deepcopy(v) for k, v in extras.items()})
 
 
 def restore(env, snap: Snapshot) -> dict:
     """Set the env back to `snap`; returns the `info` of the restored state (h^v etc.)."""
-    u = env.unwrapped
-    u.set_state_dict(snap.state)
-    u._elapsed_steps[...] = snap.elapsed
-    return u.evaluate()
-
-
-def _component_ids(u, names) -> set[int]:
-    ids: set[int] = set()
-    for n in names:
-        obj = getattr(u, n, None)
-        if obj is None:
-            continue
-        obj = getattr(obj, "articulation", obj)
-        links = obj.get_links() if hasattr(obj, "get_links") else [obj]
-        for link in links:
-            ids |= {id(c) for c in getattr(link, "_objs", [])}
-    return ids
+    return env.unwrapped.restore_state(snap.state, snap.elapsed)
 
 
 def arm_contacts(env, arm: int, touch_ok: tuple[str, ...] = (), penetration_tol: float = 2e-3) -> list[tuple[str, str, float]]:
-    """Contacts of `arm`'s links with anything but the actors named in `touch_ok` (env attributes),
-    in the current CPU-sim state (after a step)."""
-    u = env.unwrapped
-    own = {id(c) for link in u.agent.agents[arm].robot.get_links() for c in link._objs}
-    ok = _component_ids(u, touch_ok)
-    out = []
-    for c in u.scene.px.get_contacts():
-        mine = [id(b) in own for b in c.bodies]
-        if mine[0] == mine[1]:
-            continue
-        other = c.bodies[1] if mine[0] else c.bodies[0]
-        if id(other) in ok:
-            continue
-        sep = min((p.separation for p in c.points), default=0.0)
-        if sep < -penetration_tol:
-            out.append((str(c.bodies[0].entity.name), str(c.bodies[1].entity.name), float(sep)))
-    return out
+    """Contacts of `arm`'s links with anything but the actors named in `touch_ok` (`TopoBimanualEnv.arm_contacts`)."""
+    return env.unwrapped.arm_contacts(arm, touch_ok, penetration_tol)
 
 
 def _hv(info) -> int:
