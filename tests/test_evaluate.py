@@ -382,3 +382,24 @@ def test_batched_evaluation_matches_one_env_per_trial(ckpts, tmp_path, monkeypat
         if r["method"] == "base":
             assert (r["success"], r["length"], r["reached_h_star"]) == (
                 one[r["seed"]].success, one[r["seed"]].length, one[r["seed"]].reached_h_star)
+
+
+def test_cli_takes_config_and_set_and_flags_override_them(tmp_path):
+    import argparse
+
+    from topovla_ms.config import ConfigError
+
+    p = argparse.ArgumentParser()
+    ev.add_arguments(p)
+    base = ["--method", "oracle", "--out", str(tmp_path / "o")]
+    assert ev.config_from_args(p.parse_args(base)) == EvalConfig()  # no flags: EvalConfig's defaults, as before
+    yml = tmp_path / "e.yaml"
+    yml.write_text("task: cable_threading\ntrials: 3\nvideos: 0\ngt_prompts: {num_candidates: 4}\n")
+    cfg = ev.config_from_args(p.parse_args(base + ["--config", str(yml), "--set", "trials=5", "--set", "max_steps=9",
+                                                   "--videos", "1"]))
+    assert (cfg.task, cfg.trials, cfg.max_steps, cfg.videos, cfg.gt_prompts) == ("cable_threading", 5, 9, 1, {"num_candidates": 4})
+    yml.write_text("trails: 3\n")
+    with pytest.raises(ConfigError, match="trails"):
+        ev.config_from_args(p.parse_args(base + ["--config", str(yml)]))
+    with pytest.raises(FileNotFoundError):
+        ev.config_from_args(p.parse_args(base + ["--config", str(tmp_path / "missing.yaml")]))

@@ -654,21 +654,25 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="box_pickup")
+    # flags left unset keep the --config file's value, else EvalConfig's default (shown)
+    p.add_argument("--config", type=Path, default=None, help="YAML with EvalConfig fields; flags and --set override it")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any EvalConfig field, e.g. --set gt_prompts.num_candidates=4")
+    p.add_argument("--task", default=None, help="a task name (default: box_pickup)")
     p.add_argument("--method", action="append", required=True,
                    help="NAME[:VLA_CKPT[:VLM_CKPT]], repeatable, e.g. ours:runs/q/vla:runs/q/vlm or oracle")
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--split", choices=("val", "test"), default="val",
+    p.add_argument("--trials", type=int, default=None, help="trials per method (default: 10)")
+    p.add_argument("--split", choices=("val", "test"), default=None,
                    help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)")
     p.add_argument("--seed", type=int, default=None, help="first trial seed (default: the split's first)")
-    p.add_argument("--mismatch-prob", type=float, default=0.5)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--num-envs", type=int, default=1)
-    p.add_argument("--sim-backend", default="physx_cpu")
-    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--mismatch-prob", type=float, default=None, help="default: 0.5")
+    p.add_argument("--workers", type=int, default=None, help="default: 1")
+    p.add_argument("--num-envs", type=int, default=None, help="default: 1")
+    p.add_argument("--sim-backend", default=None, help="default: physx_cpu")
+    p.add_argument("--image-size", type=int, default=None, help="default: 224")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--videos", type=int, default=2)
-    p.add_argument("--domain-randomization", action="store_true")
+    p.add_argument("--videos", type=int, default=None, help="default: 2")
+    p.add_argument("--domain-randomization", action="store_true", default=None)
     p.add_argument("--out", required=True)
 
 
@@ -680,12 +684,21 @@ def parse_method(text: str) -> MethodSpec:
     return MethodSpec(parts[0], *(p or None for p in parts[1:3]))
 
 
+def config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given (`config.load_config`)."""
+    from topovla_ms.config import load_config, to_dict
+
+    flags = {"task": args.task, "trials": args.trials, "split": args.split, "seed": args.seed,
+             "mismatch_prob": args.mismatch_prob, "workers": args.workers, "num_envs": args.num_envs,
+             "sim_backend": args.sim_backend, "image_size": args.image_size, "max_steps": args.max_steps,
+             "videos": args.videos, "domain_randomization": args.domain_randomization}
+    cfg = load_config(EvalConfig, getattr(args, "config", None), list(getattr(args, "overrides", [])))
+    given = {k: v for k, v in flags.items() if v is not None}
+    return load_config(EvalConfig, {**to_dict(cfg), **given}) if given else cfg
+
+
 def run(args: argparse.Namespace) -> int:
-    cfg = EvalConfig(task=args.task, trials=args.trials, split=args.split, seed=args.seed,
-                     mismatch_prob=args.mismatch_prob,
-                     workers=args.workers, num_envs=args.num_envs, sim_backend=args.sim_backend,
-                     image_size=args.image_size, max_steps=args.max_steps, videos=args.videos,
-                     domain_randomization=args.domain_randomization)
+    cfg = config_from_args(args)
     methods = [parse_method(m) for m in args.method]
     paths = evaluate(cfg, methods, args.out)
     print(Path(paths["markdown"]).read_text())
