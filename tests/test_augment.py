@@ -138,3 +138,23 @@ def test_cable_threading_tip_pulled_back_is_threaded(tmp_path):
         assert ep is not None and ep.hv[0] == 0 and ep.hv[-1] == 1 and ep.h_star == 1
     finally:
         env.close()
+
+
+def test_cli_set_and_positional_overrides_are_one_syntax(tmp_path):
+    import argparse
+
+    from topovla_ms.config import ConfigError
+
+    p = argparse.ArgumentParser()
+    A.add_arguments(p)
+    yml = tmp_path / "a.yaml"
+    yml.write_text("task: cable_threading\nepisodes: 2\nrrt: {max_iters: 50}\n")
+    via_set = A.config_from_args(p.parse_args(["--config", str(yml), "--episodes", "3", "--set", "rrt.time_limit_s=2",
+                                               "--set", "num_candidates=4"]))
+    positional = A.config_from_args(p.parse_args(["--config", str(yml), "--episodes", "3", "rrt.time_limit_s=2",
+                                                  "num_candidates=4"]))
+    assert via_set == positional
+    assert (via_set.task, via_set.episodes, via_set.num_candidates, via_set.rrt) == ("cable_threading", 3, 4,
+                                                                                     {"max_iters": 50, "time_limit_s": 2})
+    with pytest.raises(ConfigError, match="num_candidatez"):
+        A.config_from_args(p.parse_args(["--set", "num_candidatez=4"]))

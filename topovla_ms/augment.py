@@ -542,17 +542,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. rrt.time_limit_s=2")
+    p.add_argument("--set", dest="set_overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any AugmentConfig field (dotted for nested), e.g. --set rrt.time_limit_s=2")
+    p.add_argument("overrides", nargs="*", help="the same KEY=VALUE overrides without --set (older spelling)")
 
 
-def run(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> AugmentConfig:
+    """`--config`, then the flags given, then `--set` / positional KEY=VALUE overrides (`config.load_config`)."""
     over = {k: getattr(args, k) for k in ("task", "policy", "out", "episodes", "seed") if getattr(args, k) is not None}
     if args.resume:
         over["resume"] = True
     if args.no_progress:
         over["progress"] = False
     cfg = load_config(AugmentConfig, args.config, over)
-    if args.overrides:
-        cfg = load_config(AugmentConfig, to_dict(cfg), args.overrides)
+    sets = list(getattr(args, "set_overrides", [])) + list(args.overrides)
+    if sets:
+        cfg = load_config(AugmentConfig, to_dict(cfg), sets)
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
     print(json.dumps(run_augment(cfg), indent=1))
     return 0
