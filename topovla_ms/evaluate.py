@@ -94,7 +94,7 @@ class EvalConfig:
     trials: int = 10
     split: str = "val"  # "val" (tuning) or "test" (reported runs); seed blocks in topovla_ms.splits
     seed: int | None = None  # first trial seed; None: the split's first (val 100,000, test 2,000,000)
-    mismatch_prob: float = 0.5  # share of starts with h^v_0 != h* (Box Pickup)
+    mismatch_prob: float = 0.5  # share of starts with h^v_0 != h* (tasks with TaskSpec.mismatched_starts)
     max_steps: int | None = None  # env steps per trial; None: the env's own limit
     sim_backend: str = "physx_cpu"
     num_envs: int = 1  # > 1 only on physx_cuda
@@ -152,9 +152,9 @@ def make_env(cfg: EvalConfig, num_envs: int = 1):
     from topovla_ms.collect import CollectConfig
     from topovla_ms.collect import make_env as make_task_env
 
-    kwargs: dict[str, Any] = {"num_envs": int(num_envs)}
-    if cfg.task == "box_pickup":
-        kwargs["mismatch_prob"] = cfg.mismatch_prob
+    from topovla_ms.tasks import task_spec
+
+    kwargs: dict[str, Any] = {"num_envs": int(num_envs), **task_spec(cfg.task).env_kwargs(cfg.mismatch_prob)}
     if cfg.max_steps is not None:
         kwargs["max_episode_steps"] = int(cfg.max_steps)
     kwargs.update(cfg.env_kwargs)
@@ -180,10 +180,11 @@ class _Prompter:
     policy update (`updates[i]`: one dict per update of env `i`, fields as `report.TrialResult.updates`)."""
 
     def __init__(self, spec: MethodSpec, env: Any, gt_config: dict | None = None):
-        from topovla_ms import prompts
+        from topovla_ms import peek, prompts
 
         self.spec = spec
         self.prompts = prompts
+        self.peek = peek
         self.vlm = None
         if spec.name in VLM_METHODS:
             from topovla_ms.learners.factory import load_policy
@@ -224,7 +225,7 @@ class _Prompter:
             shown = rgb
         elif self.spec.name in PEEK_METHODS:
             paths, mask_points = self.vlm.predict_peek(rgb, instruction)
-            shown = torch.stack([torch.as_tensor(P.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)])
+            shown = torch.stack([torch.as_tensor(self.peek.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)])
         else:
             if self.spec.name == "ours":
                 hv_hat = self.vlm.predict_hv(rgb, instruction).long().cpu().reshape(-1)
@@ -264,10 +265,9 @@ def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoint
     the active TCP to the subgoal a scripted oracle would pursue from this state (what `ours-gt` falls back
     to). Read-only: the oracle is reset at the current state, the simulator is not stepped. None elsewhere or
     where the drawn prompt is empty."""
-    from topovla_ms.augment import TASK_DEFAULTS
     from topovla_ms.planning.oracle import make_oracle
     from topovla_ms.prompts import Camera, continuation_waypoints
-    from topovla_ms.tasks import task_name_of
+    from topovla_ms.tasks import task_name_of, task_spec
     from topovla_ms.vlm_eval import polyline_error_px
 
     out: list[float | None] = [None] * len(waypoints)
@@ -275,7 +275,7 @@ def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoint
     u = env.unwrapped
     if not due or not (hasattr(u, "ee_poses") and hasattr(u, "scene_camera_params")):
         return out  # nothing due, or no privileged geometry (a simulator-free stand-in env)
-    arm = TASK_DEFAULTS[task_name_of(env)]["active_arm"]
+    arm = task_spec(task_name_of(env)).active_arm
     tracker = make_oracle(env)
     tracker.reset(env)
     goal = tracker.next_subgoal_targets(env)[:, arm, :3].cpu().double()
@@ -654,21 +654,25 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="box_pickup")
+    # flags left unset keep the --config file's value, else EvalConfig's default (shown)
+    p.add_argument("--config", type=Path, default=None, help="YAML with EvalConfig fields; flags and --set override it")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any EvalConfig field, e.g. --set gt_prompts.num_candidates=4")
+    p.add_argument("--task", default=None, help="a task name (default: box_pickup)")
     p.add_argument("--method", action="append", required=True,
                    help="NAME[:VLA_CKPT[:VLM_CKPT]], repeatable, e.g. ours:runs/q/vla:runs/q/vlm or oracle")
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--split", choices=("val", "test"), default="val",
+    p.add_argument("--trials", type=int, default=None, help="trials per method (default: 10)")
+    p.add_argument("--split", choices=("val", "test"), default=None,
                    help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)")
     p.add_argument("--seed", type=int, default=None, help="first trial seed (default: the split's first)")
-    p.add_argument("--mismatch-prob", type=float, default=0.5)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--num-envs", type=int, default=1)
-    p.add_argument("--sim-backend", default="physx_cpu")
-    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--mismatch-prob", type=float, default=None, help="default: 0.5")
+    p.add_argument("--workers", type=int, default=None, help="default: 1")
+    p.add_argument("--num-envs", type=int, default=None, help="default: 1")
+    p.add_argument("--sim-backend", default=None, help="default: physx_cpu")
+    p.add_argument("--image-size", type=int, default=None, help="default: 224")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--videos", type=int, default=2)
-    p.add_argument("--domain-randomization", action="store_true")
+    p.add_argument("--videos", type=int, default=None, help="default: 2")
+    p.add_argument("--domain-randomization", action="store_true", default=None)
     p.add_argument("--out", required=True)
 
 
@@ -680,12 +684,21 @@ def parse_method(text: str) -> MethodSpec:
     return MethodSpec(parts[0], *(p or None for p in parts[1:3]))
 
 
+def config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given (`config.load_config`)."""
+    from topovla_ms.config import load_config, to_dict
+
+    flags = {"task": args.task, "trials": args.trials, "split": args.split, "seed": args.seed,
+             "mismatch_prob": args.mismatch_prob, "workers": args.workers, "num_envs": args.num_envs,
+             "sim_backend": args.sim_backend, "image_size": args.image_size, "max_steps": args.max_steps,
+             "videos": args.videos, "domain_randomization": args.domain_randomization}
+    cfg = load_config(EvalConfig, getattr(args, "config", None), list(getattr(args, "overrides", [])))
+    given = {k: v for k, v in flags.items() if v is not None}
+    return load_config(EvalConfig, {**to_dict(cfg), **given}) if given else cfg
+
+
 def run(args: argparse.Namespace) -> int:
-    cfg = EvalConfig(task=args.task, trials=args.trials, split=args.split, seed=args.seed,
-                     mismatch_prob=args.mismatch_prob,
-                     workers=args.workers, num_envs=args.num_envs, sim_backend=args.sim_backend,
-                     image_size=args.image_size, max_steps=args.max_steps, videos=args.videos,
-                     domain_randomization=args.domain_randomization)
+    cfg = config_from_args(args)
     methods = [parse_method(m) for m in args.method]
     paths = evaluate(cfg, methods, args.out)
     print(Path(paths["markdown"]).read_text())
