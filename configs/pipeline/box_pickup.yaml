@@ -17,7 +17,7 @@ collect:                       # D_nominal
 train_base:
   # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
   preset: &vla_recipe configs/vla/cpu.yaml   # issue 13's recipe (BENCHMARKS "VLA learning")
-  train: &vla_train {steps: 2000}
+  train: &vla_train {steps: 1000}
 augment:
   episodes: 10
   seed: 10000

@@ -20,7 +20,7 @@ model:
   image_shift: 4            # training-time random shift, pixels per axis at the 96 px input (DrQ)
 train:
   output_dir: runs/vla_cpu
-  steps: 3000
+  steps: 1000              # Box Pickup: 90 % of nominal starts at 1,000 steps, 84-88 % at 2,000 (BENCHMARKS)
   batch_size: 32
   lr: 1.0e-3
   warmup_steps: 100
