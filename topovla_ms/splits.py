@@ -109,10 +109,17 @@ def apply_pipeline_seed(stage: str, section: dict, k: int) -> dict:
 
     k = check_pipeline_seed(k)
     s = dict(section)
+
+    def count(v: Any, default: int = 1) -> int:
+        # a mistyped count is reported by the stage's own validation, with the key's name, not here
+        return v if isinstance(v, int) and not isinstance(v, bool) else default
+
+    if stage in ("collect", "augment") and not isinstance(s.get("seed", 0), int):
+        return s  # validation names the bad seed
     if stage == "collect":
-        s["seed"] = shifted("collect", s.get("seed", CollectConfig.seed), k, int(s.get("episodes", 1)))
+        s["seed"] = shifted("collect", s.get("seed", CollectConfig.seed), k, count(s.get("episodes")))
     elif stage == "augment":
-        s["seed"] = shifted("augment", s.get("seed", AugmentConfig.seed), k, int(s.get("episodes", 1)))
+        s["seed"] = shifted("augment", s.get("seed", AugmentConfig.seed), k, count(s.get("episodes")))
     elif stage.startswith("train_"):
         if k:
             train = dict(s.get("train") or {})
@@ -122,7 +129,7 @@ def apply_pipeline_seed(stage: str, section: dict, k: int) -> dict:
         if hv and (k or "seed" in hv):  # pipeline seed 0 leaves an existing section (and its cache key) as it is
             hv = dict(hv)
             hv["seed"] = shifted("hv_configurations", hv.get("seed", HV_CONFIGURATIONS_BLOCK[0]), k,
-                                 int(hv.get("configurations", 200)))
+                                 count(hv.get("configurations"), 200))
             s["hv_configurations"] = hv
     return s
 
