@@ -441,7 +441,7 @@ def test_train_vla_resume_after_kill_matches_uninterrupted_run(tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    rows = lambda run: [{k: v for k, v in r.items() if k != "samples_per_s"}  # noqa: E731
+    rows = lambda run: [{k: v for k, v in r.items() if k not in ("samples_per_s", "elapsed_s")}  # noqa: E731
                         for r in read_metrics(tmp_path / run / "metrics.jsonl")]
     assert rows("full") == rows("part") and [r["step"] for r in rows("part")] == [1, 2, 3, 4, 5, 6]
 
