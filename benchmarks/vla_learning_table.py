@@ -1,6 +1,6 @@
 """The learning-curve table of BENCHMARKS.md ("VLA learning") from committed curve files.
 
-    python benchmarks/vla_learning_table.py results/vla_learning
+    python benchmarks/vla_learning_table.py results/vla_learning [--plot results/vla_learning/curves.png]
 
 Reads every ``<run>/curve.json`` written by `bench_vla_learning.py` and prints one markdown row per
 evaluated checkpoint: task, run, weights, demonstrations, optimizer steps, training minutes, successes /
@@ -29,5 +29,36 @@ def rows(root: Path) -> list[str]:
     return out
 
 
+def plot(root: Path, png: Path) -> None:
+    """Every run's EMA-weight success against optimizer steps, one panel per task, with Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [json.loads(f.read_text()) | {"name": f.parent.name} for f in sorted(root.glob("*/curve.json"))]
+    tasks = sorted({r["meta"]["task"] for r in runs})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for r in (r for r in runs if r["meta"]["task"] == task):
+            pts = sorted((p for p in r["points"] if p["variant"] == "ema"), key=lambda p: p["step"])
+            y = [100 * p["success"] for p in pts]
+            err = [[100 * (p["success"] - p["ci95"][0]) for p in pts], [100 * (p["ci95"][1] - p["success"]) for p in pts]]
+            ax.errorbar([p["step"] for p in pts], y, yerr=err, marker="o", capsize=3,
+                        label=f"{r['name']} ({r['meta'].get('demonstrations', '?')} demos)")
+        ax.set_title(task)
+        ax.set_xlabel("optimizer steps (batch 32)")
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel("nominal success (%), Wilson 95 %")
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
 if __name__ == "__main__":
-    print("\n".join(rows(Path(sys.argv[1] if len(sys.argv) > 1 else "results/vla_learning"))))
+    root = Path(sys.argv[1] if len(sys.argv) > 1 and not sys.argv[1].startswith("--") else "results/vla_learning")
+    print("\n".join(rows(root)))
+    if "--plot" in sys.argv:
+        plot(root, Path(sys.argv[sys.argv.index("--plot") + 1]))
