@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from topovla_ms import splits
-from topovla_ms.pipeline import build_stages, resolve_config
+from topovla_ms.pipeline import build_stages, resolve_config, validate_stages
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = sorted([*ROOT.glob("configs/pipeline/*.yaml"), ROOT / "configs/quickstart.yaml", ROOT / "configs/tiny.yaml"])
@@ -89,6 +89,17 @@ def test_reported_presets_run_on_the_test_split():
         assert text.count("configs/vla/") == 1 and "&vla_recipe" in text
     box = resolve_config(ROOT / "configs/pipeline/box_pickup.yaml", base_dir=ROOT)
     assert box["evaluate"]["mismatch_prob"] == 0.5 and "near_post" in box["eval_vlm"]["sets"]
+
+
+@pytest.mark.parametrize("path", sorted(p.name for p in (ROOT / "configs/pipeline").glob("*.yaml")) + ["quickstart", "tiny"])
+def test_every_shipped_pipeline_config_passes_the_pre_run_check(path):
+    """The check a run makes before any stage starts, on every shipped config and pipeline seed: a preset
+    naming a method or key the code does not know fails here, not after an hour of collection."""
+    file = ROOT / (f"configs/{path}.yaml" if path in ("quickstart", "tiny") else f"configs/pipeline/{path}")
+    for seed in (0, 1, 2):
+        cfg = resolve_config(file, base_dir=ROOT)
+        cfg["seed"] = seed
+        validate_stages(build_stages(cfg))
 
 
 def test_code_defaults_and_seed_literals_lie_in_declared_ranges():

@@ -325,7 +325,6 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
 
 
 _VALIDATE_DIR = "<checked before the run>"  # stand-in for paths only known when a stage runs
-METHODS = ("base", "peek", "ours", "ours-gt", "oracle")
 
 
 def validate_stages(stages: list[Stage]) -> None:
@@ -370,7 +369,7 @@ def validate_stages(stages: list[Stage]) -> None:
                 if unknown or "task" not in s:
                     raise ValueError(f"needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
             elif stage.name == "evaluate":
-                from topovla_ms.evaluate import EvalConfig
+                from topovla_ms.evaluate import METHODS, EvalConfig
 
                 methods = s.pop("methods", ["base", "peek", "ours"])
                 bad = [m for m in methods if m not in METHODS] if isinstance(methods, list) else [methods]
