@@ -1,6 +1,6 @@
 # Two commands do all set-up on a fresh machine (see README):
 #   make quickstart   set up, then run the main job on the embedded default config
-#   make test         set up, then run the test suite
+#   make test         set up, then lint (ruff) and run the test suite
 VENV := .venv
 PY := $(VENV)/bin/python
 
@@ -13,6 +13,7 @@ quickstart: setup
 	$(VENV)/bin/topovla pipeline --config configs/quickstart.yaml
 
 test: setup
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 
 clean:

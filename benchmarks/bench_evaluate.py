@@ -21,13 +21,13 @@ import time
 from pathlib import Path
 
 import torch
+
+from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate, make_env
 from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
 from topovla_ms.learners.vla.modeling_native import NativeVLA
 from topovla_ms.learners.vla.processor import NormStats, Processor
 from topovla_ms.learners.vlm.configuration_native import NativeVLMConfig
 from topovla_ms.learners.vlm.modeling_native import NativeVLM
-
-from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate, make_env
 
 
 def checkpoints(root: Path, instruction: str) -> dict[str, str]:

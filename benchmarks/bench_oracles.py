@@ -14,9 +14,9 @@ import time
 
 import gymnasium as gym
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS
 
 import topovla_ms.tasks as tasks
-from mani_skill.utils.registration import REGISTERED_ENVS
 from topovla_ms.planning.oracle import make_oracle
 
 
@@ -37,7 +37,7 @@ def run(task: str, episodes: int, seed_offset: int = 0, mismatch_prob: float | N
         _, info = env.reset(seed=seed_offset + i, options=opts)
         oracle.reset(env)
         ok, steps, ever = False, 0, bool(info.get("ever_hv_correct", torch.tensor([True]))[0])
-        for steps in range(1, max_steps + 1):
+        for steps in range(1, max_steps + 1):  # noqa: B007 (read after the loop)
             _, _, _, _, info = env.step(oracle.act(env))
             if bool(info["success"][0]):
                 ok = True

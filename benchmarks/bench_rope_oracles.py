@@ -25,6 +25,7 @@ def main() -> None:
 
     import gymnasium as gym
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper
+
     from topovla_ms.planning.oracle import make_oracle
     from topovla_ms.tasks import TASKS
 
@@ -37,7 +38,7 @@ def main() -> None:
         t0 = time.time()
         env.reset(seed=seed)
         oracle.reset(env)
-        for t in range(max_steps):
+        for t in range(max_steps):  # noqa: B007 (read after the loop)
             _, _, _, trunc, info = env.step(oracle.act(env))
             if bool(oracle.done.all()) or bool(torch.as_tensor(trunc).any()):
                 break

@@ -17,9 +17,9 @@ import time
 
 import gymnasium as gym
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS
 
 import topovla_ms.tasks as tasks
-from mani_skill.utils.registration import REGISTERED_ENVS
 
 BASELINES = ("PickCube-v1", "TwoRobotPickCube-v1")
 

@@ -1,12 +1,18 @@
 """Trials per minute of the evaluator on the CPU: one process vs `workers=2` vs ManiSkill's CPU vector env
 (`num_envs=2`, physx_cpu). `python benchmarks/bench_vector_eval.py TRIALS MAX_STEPS` (BENCHMARKS.md, Evaluation)."""
-import sys, time, json, torch, tempfile
+import sys
+import tempfile
+import time
 from pathlib import Path
+
+import torch
+
+from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
 from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
 from topovla_ms.learners.vla.modeling_native import NativeVLA
 from topovla_ms.learners.vla.processor import NormStats, Processor
 from topovla_ms.tasks import TopoBoxPickupEnv
-from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
+
 if __name__ == "__main__":
     IMAGE = 64
     root = Path(tempfile.mkdtemp())

@@ -16,11 +16,11 @@ import time
 
 import torch
 from tensordict import TensorDict
+
 from topovla_ms.learners.factory import make_config, make_model
 from topovla_ms.learners.train import load_run_config
 from topovla_ms.learners.vla.modeling_native import NativeVLAPolicy
 from topovla_ms.learners.vla.processor import Processor
-
 from topovla_ms.policies import PolicyObservation
 
 

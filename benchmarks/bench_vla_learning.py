@@ -74,8 +74,8 @@ def train_phase(args: argparse.Namespace, out: Path) -> None:
     steps = sorted(set(args.eval_steps))
     run["train"]["steps"] = max(steps)
     # a checkpoint at every evaluated step: save_every = their gcd
-    from math import gcd
     from functools import reduce
+    from math import gcd
 
     run["train"]["save_every"] = reduce(gcd, steps)
     (out / "run_config.json").write_text(json.dumps(run, indent=1))

@@ -15,6 +15,7 @@ import time
 
 import torch
 from tensordict import TensorDict
+
 from topovla_ms.learners.factory import make_config, make_model
 from topovla_ms.learners.train import load_run_config
 from topovla_ms.learners.vla.processor import Processor

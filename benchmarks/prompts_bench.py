@@ -12,7 +12,15 @@ import numpy as np
 import torch
 
 from topovla_ms.peek import PeekPrompt, draw_peek_batch, pack_peek
-from topovla_ms.prompts import Camera, PromptKind, draw_prompts, episode_waypoints, format_waypoints, pad_waypoints, parse_waypoints
+from topovla_ms.prompts import (
+    Camera,
+    PromptKind,
+    draw_prompts,
+    episode_waypoints,
+    format_waypoints,
+    pad_waypoints,
+    parse_waypoints,
+)
 
 
 def best_of(fn, repeats: int) -> float:

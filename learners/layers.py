@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any, Self
 
 import torch
+from torch import nn
+
 from topovla_ms.learners.checkpoint import (
     load_weights,
     read_config,
@@ -20,7 +22,6 @@ from topovla_ms.learners.checkpoint import (
     save_weights,
     write_config,
 )
-from torch import nn
 
 
 def _groups(channels: int) -> int:

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from topovla_ms.learners.checkpoint import LATEST_FILE, load_weights, read_config, resolve_checkpoint
 from torch import nn
+
+from topovla_ms.learners.checkpoint import LATEST_FILE, load_weights, read_config, resolve_checkpoint
 
 TRAIN_CONFIG_FILE = "train_config.json"
 TRAIN_STATE_FILE = "train_state.pt"

@@ -14,9 +14,9 @@ import json
 import math
 import os
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -90,7 +90,7 @@ class CollisionWorld:
     def __len__(self) -> int:
         return len(self.names)
 
-    def extended(self, primitives: Sequence[Primitive]) -> "CollisionWorld":
+    def extended(self, primitives: Sequence[Primitive]) -> CollisionWorld:
         return CollisionWorld(self.primitives + list(primitives), self.dtype)
 
     def signed_distance_all(self, points: torch.Tensor) -> torch.Tensor:

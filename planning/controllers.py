@@ -9,8 +9,8 @@ its pose, and reports every step to an optional callback so the caller can recor
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 

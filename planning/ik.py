@@ -9,8 +9,8 @@ as one batch, which is what makes the solver fast on a CPU.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 

@@ -16,14 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 from mani_skill.utils.geometry.rotation_conversions import (
     matrix_to_euler_angles,
+    matrix_to_quaternion,
+    quaternion_apply,
     quaternion_invert,
     quaternion_multiply,
     quaternion_to_matrix,
-    quaternion_apply,
-    matrix_to_quaternion,
 )
 
 __all__ = [
@@ -31,7 +30,7 @@ __all__ = [
     "make_oracle", "quat_angle",
 ]
 
-ORACLES: dict[str, type["ScriptedOracle"]] = {}
+ORACLES: dict[str, type[ScriptedOracle]] = {}
 
 
 def register_oracle(task: str):
@@ -45,7 +44,7 @@ def register_oracle(task: str):
     return deco
 
 
-def make_oracle(env, **kwargs) -> "ScriptedOracle":
+def make_oracle(env, **kwargs) -> ScriptedOracle:
     """Build the scripted oracle for ``env``'s task (wrapped envs are fine)."""
     from topovla_ms.tasks import task_name_of
 

@@ -16,6 +16,7 @@ in the goal the oracle is done.
 from __future__ import annotations
 
 import torch
+
 from topovla_ms.tasks.rope_pulling import top_down_rot
 
 from .oracle import ScriptedOracle, pose_from_rot, register_oracle

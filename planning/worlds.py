@@ -28,7 +28,7 @@ class BimanualLayout:
     table_height: float = 0.76
 
     @classmethod
-    def from_env_class(cls, env_cls) -> "BimanualLayout":
+    def from_env_class(cls, env_cls) -> BimanualLayout:
         return cls(
             robot_base_x=float(env_cls.robot_base_x),
             robot_base_y=float(env_cls.robot_base_y),

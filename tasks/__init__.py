@@ -12,9 +12,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from .scene import DomainRandomizationConfig, TopoBimanualEnv
-from .box_pickup import TopoBoxPickupEnv
 from . import cable_threading, rope_pulling  # noqa: F401  (register their envs)
+from .box_pickup import TopoBoxPickupEnv
+from .scene import DomainRandomizationConfig, TopoBimanualEnv
 from .spec import TaskSpec
 
 # name -> (env id, module whose ``SPEC`` is the task's TaskSpec)

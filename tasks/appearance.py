@@ -14,8 +14,8 @@ time, and every episode paints either a pattern or a solid texture of the drawn 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -38,7 +38,7 @@ class MaterialGroup:
     free_color: bool = False
 
     @classmethod
-    def of(cls, per_env_materials: Sequence[Sequence], free_color: bool = False) -> "MaterialGroup":
+    def of(cls, per_env_materials: Sequence[Sequence], free_color: bool = False) -> MaterialGroup:
         mats = [list({id(m): m for m in ms}.values()) for ms in per_env_materials]  # dedupe shared materials
         bases = [[np.asarray(m.base_color, dtype=np.float32) for m in ms] for ms in mats]
         return cls(mats, bases, free_color)

@@ -7,7 +7,6 @@ import itertools
 import numpy as np
 import sapien
 import torch
-
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
@@ -302,7 +301,6 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         """``[B, 2]`` bool: TCP inside the handle opening region (between the bars, at bar depth)."""
         rel = self.tcp_in_handle_frame()
         hy, yo = self.box_half_size[1], self.handle_outer_y - self.bar_half
-        yc = (hy + yo) / 2
         half_open_y = (yo - hy) / 2
         half_open_z = (self.handle_top_z - self.handle_bottom_z) / 2 - self.bar_half
         lo, hi = self.grasp_depth_range

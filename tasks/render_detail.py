@@ -21,7 +21,7 @@ import hashlib
 import os
 import re
 import tempfile
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -152,7 +152,7 @@ def _cache_dir() -> Path:
     return Path(root) / "render_detail"
 
 
-@lru_cache(maxsize=None)
+@cache
 def low_poly_urdf() -> str:
     """Path of a copy of ManiSkill's ``panda_v2.urdf`` whose visual meshes are the low-poly ones.
 
@@ -189,7 +189,7 @@ def low_poly_urdf() -> str:
     return str(urdf)
 
 
-@lru_cache(maxsize=None)
+@cache
 def panda_agent_cls(detail: str):
     """ManiSkill's ``Panda`` (``"full"``) or a subclass of it loading :func:`low_poly_urdf` (``"low"``).
 

@@ -5,12 +5,11 @@ from __future__ import annotations
 import gymnasium as gym
 import pytest
 import torch
-
 from mani_skill.utils.registration import REGISTERED_ENVS
 
 import topovla_ms.tasks  # noqa: F401  (registers the envs)
-from topovla_ms.planning.oracle import ORACLES, CartesianController, make_oracle
 from topovla_ms.planning.box_pickup_oracle import BoxPickupOracle
+from topovla_ms.planning.oracle import ORACLES, CartesianController, make_oracle
 
 pytestmark = pytest.mark.sim
 

@@ -7,7 +7,15 @@ import pytest
 import torch
 
 from topovla_ms.planning import collision as C
-from topovla_ms.planning.collision import Box, Capsule, CollisionChecker, CollisionConfig, CollisionWorld, RobotSpheres, Sphere
+from topovla_ms.planning.collision import (
+    Box,
+    Capsule,
+    CollisionChecker,
+    CollisionConfig,
+    CollisionWorld,
+    RobotSpheres,
+    Sphere,
+)
 from topovla_ms.planning.kinematics import LINK_NAMES, PandaKinematics, panda_urdf_path
 
 

@@ -9,6 +9,9 @@ from dataclasses import asdict
 
 import pytest
 import torch
+
+from topovla_ms import evaluate as ev
+from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
 from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
 from topovla_ms.learners.vla.modeling_native import NativeVLA
 from topovla_ms.learners.vla.processor import NormStats, Processor
@@ -17,9 +20,6 @@ from topovla_ms.learners.vlm.configuration_native import (
     NativeVLMConfig,
 )
 from topovla_ms.learners.vlm.modeling_native import NativePeekVLM, NativeVLM
-
-from topovla_ms import evaluate as ev
-from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
 from topovla_ms.prompts import PromptKind
 from topovla_ms.report import load_trials
 
@@ -198,9 +198,8 @@ def test_trial_log_survives_a_crash_and_resume_runs_only_missing_trials(ckpts, t
 def test_ground_truth_prompter_corrects_then_continues(tmp_path):
     """Mismatched start: a planned correction path (cached), then after the oracle restores h* a
     continuation arrow toward the next subgoal; a nominal start gets no prompt."""
-    from topovla_ms.planning.oracle import make_oracle
-
     from topovla_ms.gt_prompts import GroundTruthPrompter, GTPromptConfig
+    from topovla_ms.planning.oracle import make_oracle
 
     cfg = small(mismatch_prob=1.0, max_steps=None, image_size=64)
     env = ev.make_env(cfg)
@@ -303,6 +302,7 @@ class _BatchedFakeBox:
 
     def __init__(self, num_envs: int):
         import gymnasium as gym
+
         from topovla_ms.tasks import TopoBoxPickupEnv
 
         self.unwrapped, self.num_envs, self.device = self, num_envs, torch.device("cpu")

@@ -8,9 +8,17 @@ import pytest
 import torch
 
 from topovla_ms.data.format import DatasetWriter, Episode
-from topovla_ms.data.loader import PEEK_KEYS, LoaderConfig, build_replay_buffer, episode_peek_fields, peek_gripper_closed
+from topovla_ms.data.loader import LoaderConfig, build_replay_buffer, episode_peek_fields, peek_gripper_closed
 from topovla_ms.data.synthetic import FakeTaskEnv, synthetic_episode
-from topovla_ms.peek import DEFAULT_PEEK_STYLE, draw_peek, episode_peek_labels, pack_peek, peek_region, unpack_peek
+from topovla_ms.peek import (
+    DEFAULT_PEEK_STYLE,
+    PEEK_KEYS,
+    draw_peek,
+    episode_peek_labels,
+    pack_peek,
+    peek_region,
+    unpack_peek,
+)
 from topovla_ms.prompts import Camera
 
 IMAGE = (48, 64)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from topovla_ms.tasks.ring import RingConfig, ring_axis, ring_centreline, ring_local_centreline
 from topovla_ms.tasks.rope import (
     RopeConfig,
@@ -115,6 +116,7 @@ def rope_env():
     from mani_skill.utils.scene_builder.table import TableSceneBuilder
     from mani_skill.utils.structs.pose import Pose
     from mani_skill.utils.structs.types import SimConfig
+
     from topovla_ms.tasks.ring import build_ring
     from topovla_ms.tasks.rope import build_rope
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 import torch
+
 from topovla_ms.tasks.cable_threading import lift_closure
 from topovla_ms.tasks.ring import RingConfig, ring_centreline
-
 from topovla_ms.topology import hv_signature
 
 
@@ -57,8 +57,9 @@ def test_lift_closure_counts_only_cable_passes(yaw):
 @pytest.fixture(scope="module")
 def cable_env():
     import gymnasium as gym
-    import topovla_ms.tasks  # noqa: F401  (registers the ids)
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper
+
+    import topovla_ms.tasks  # noqa: F401  (registers the ids)
 
     env = FlattenActionSpaceWrapper(gym.make("TopoCableThreading-v1", obs_mode="state", sim_backend="physx_cpu"))
     yield env
@@ -68,8 +69,9 @@ def cable_env():
 @pytest.fixture(scope="module")
 def rope_env():
     import gymnasium as gym
-    import topovla_ms.tasks  # noqa: F401
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper
+
+    import topovla_ms.tasks  # noqa: F401
 
     env = FlattenActionSpaceWrapper(gym.make("TopoRopePulling-v1", obs_mode="state", sim_backend="physx_cpu"))
     yield env
@@ -146,6 +148,7 @@ def test_rope_tip_starts_beyond_reach_and_success_on_built_state(rope_env):
 @pytest.mark.sim
 def test_cable_threaded_state_gives_hv_1_and_success(cable_env):
     from mani_skill.utils.structs.pose import Pose
+
     from topovla_ms.tasks.rope_pulling import set_arm_top_down, top_down_rot
 
     u = cable_env.unwrapped
@@ -211,6 +214,7 @@ def test_cable_start_grasp_holds_through_lift_and_drag(cable_env, seed):
 @pytest.mark.parametrize("env_id", ["TopoCableThreading-v1", "TopoRopePulling-v1"])
 def test_domain_randomization_changes_pixels_not_physics(env_id):
     import gymnasium as gym
+
     import topovla_ms.tasks  # noqa: F401
 
     states, images = [], []

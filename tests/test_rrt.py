@@ -5,16 +5,22 @@ import math
 import pytest
 import torch
 
-from topovla_ms.planning.collision import Box, CollisionChecker, CollisionConfig, CollisionWorld
+from topovla_ms.planning.collision import Box, CollisionChecker, CollisionWorld
 from topovla_ms.planning.kinematics import PandaKinematics
-from topovla_ms.planning.rrt import JTRRTConfig, JTRRTPlanner, ee_delta_pose_actions, joint_pos_actions, time_parameterize
-from topovla_ms.planning.worlds import BimanualLayout, box_pickup_primitives
+from topovla_ms.planning.rrt import (
+    JTRRTConfig,
+    JTRRTPlanner,
+    ee_delta_pose_actions,
+    joint_pos_actions,
+    time_parameterize,
+)
 
 
 @pytest.fixture(scope="module")
 def post_scene():
     """Right arm of the Box Pickup layout with its TCP through the gate (h^v = 1 start)."""
-    import sys, os
+    import os
+    import sys
 
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
     from bench_planning import box_pickup_queries

@@ -40,8 +40,8 @@ def _in_block(name: str, lo: int, hi: int, block: tuple[int, int]):
 
 @pytest.mark.parametrize("path", [str(p.relative_to(ROOT)) for p in PRESETS])
 def test_shipped_presets_stay_in_their_blocks_for_every_pipeline_seed(path):
-    from topovla_ms.evaluate import EvalConfig
     from topovla_ms.config import load_config
+    from topovla_ms.evaluate import EvalConfig
 
     cfg = resolve_config(ROOT / path, base_dir=ROOT)
     seen: dict[str, list[tuple[int, int]]] = {}

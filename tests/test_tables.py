@@ -55,7 +55,7 @@ def test_tables_mean_spread_and_pooled_wilson(results):
     head = next(line for line in md.splitlines() if line.startswith("| Method |"))
     assert head.index("Rope Pulling") < head.index("Box Pickup")
     lo, hi = wilson_interval(21, 30)  # ours on Box Pickup: 6 + 7 + 8 of 30
-    assert f"| Ours | 50 ± 10 [" in md  # Rope: 40, 50, 60 -> mean 50, sd 10
+    assert "| Ours | 50 ± 10 [" in md  # Rope: 40, 50, 60 -> mean 50, sd 10
     assert f"70 ± 10 [{100 * lo:.0f}, {100 * hi:.0f}] 3x10" in md
     assert "| Base policy | 50 ± 0 [" in md  # 5, 5, 5 of 10: no spread
     box = data["box_pickup"]["success"]["ours"]

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 from _learner_synthetic import RepeatSampler, synthetic_examples
-from topovla_ms.learners.checkpoint import save_weights, write_config
-from topovla_ms.learners.train import TrainConfig, plot_loss_curve, train, warmup_cosine
 from torch import nn
 
+from topovla_ms.learners.checkpoint import save_weights, write_config
+from topovla_ms.learners.train import TrainConfig, plot_loss_curve, train, warmup_cosine
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

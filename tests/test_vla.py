@@ -7,14 +7,13 @@ import json
 import pytest
 import torch
 from _learner_synthetic import INSTRUCTIONS, synthetic_examples
+
 from topovla_ms.learners.factory import load_policy, make_config, make_model
 from topovla_ms.learners.train import TrainConfig, load_model_weights, train
 from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
 from topovla_ms.learners.vla.modeling_native import NativeVLA, NativeVLAPolicy
 from topovla_ms.learners.vla.processor import NormStats, Processor
-
 from topovla_ms.policies import PolicyObservation, VLAPolicy
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -221,7 +220,6 @@ def test_cli_train_resume_and_fine_tune_on_lerobot(tmp_path):
 
 
 def test_unknown_or_unsupported_data_settings_are_errors(tmp_path):
-    from _learner_synthetic import write_dataset
 
     from topovla_ms.train_vla import train_vla
 
@@ -238,6 +236,7 @@ def test_unknown_or_unsupported_data_settings_are_errors(tmp_path):
 def test_cli_trains_the_peek_baseline_vla(tmp_path):
     """`data.prompts: peek`: the loader packs PEEK labels and draws PEEK's images; the VLA trains on them."""
     from _learner_synthetic import TINY_VLA, write_dataset
+
     from topovla_ms.cli import main
 
     data = write_dataset(tmp_path / "data", object_points=6)

@@ -7,6 +7,7 @@ import pytest
 import torch
 from _learner_synthetic import RepeatSampler, synthetic_examples, write_dataset
 from test_train import NoisyRegressor, _Crash, _CrashAfter, cfg
+
 from topovla_ms.learners.checkpoint import load_weights
 from topovla_ms.learners.layers import random_shift
 from topovla_ms.learners.train import TRAIN_STATE_FILE, WeightEMA, train

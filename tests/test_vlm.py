@@ -5,14 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 from _learner_synthetic import INSTRUCTIONS, synthetic_examples
+
 from topovla_ms.learners.factory import load_policy
 from topovla_ms.learners.train import TrainConfig, train
 from topovla_ms.learners.vla.processor import Processor
 from topovla_ms.learners.vlm.configuration_native import NativeVLMConfig
 from topovla_ms.learners.vlm.modeling_native import NativeVLM, NativeVLMPolicy
-
 from topovla_ms.policies import VLMPolicy
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -295,6 +294,7 @@ def test_cli_trains_the_peek_baseline_vlm(tmp_path):
     """`data.targets: peek` (as the pipeline's PEEK stage sets it) trains `native_peek_vlm` on the loader's
     packed PEEK labels; the checkpoint loads as the evaluator's PEEK VLM."""
     from _learner_synthetic import TINY_VLM, write_dataset
+
     from topovla_ms.cli import main
     from topovla_ms.learners.vlm.modeling_native import NativePeekVLMPolicy
 

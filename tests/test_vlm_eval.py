@@ -215,6 +215,7 @@ def test_mismatch_prob_on_a_task_without_mismatched_starts_is_an_error(tmp_path)
 def _tiny_vlm_checkpoint(run_dir, instructions):
     """A 3-step native VLM run folder (untrained weights are fine: the tests check bookkeeping)."""
     from _learner_synthetic import INSTRUCTIONS, RepeatSampler, synthetic_examples
+
     from topovla_ms.learners.train import TrainConfig, train
     from topovla_ms.learners.vla.processor import Processor
     from topovla_ms.learners.vlm.configuration_native import NativeVLMConfig
@@ -230,10 +231,9 @@ def _tiny_vlm_checkpoint(run_dir, instructions):
 @pytest.mark.sim
 def test_box_pickup_configurations_through_the_pipeline_stage(tmp_path):
     """The pipeline's eval_vlm stage samples labelled, cached configurations and evaluates the VLM on them."""
-    from topovla_ms.tasks.box_pickup import TopoBoxPickupEnv
-
     from topovla_ms.data.format import Dataset
     from topovla_ms.pipeline import _stage_eval_vlm
+    from topovla_ms.tasks.box_pickup import TopoBoxPickupEnv
 
     _tiny_vlm_checkpoint(tmp_path / "vlm", [TopoBoxPickupEnv.instruction])
     seed = 500_000  # the val split's first; draws 0.60, 0.31, 0.59, 0.69 -> nominal, mismatched, nominal, nominal

@@ -151,7 +151,6 @@ def make_env(cfg: EvalConfig, num_envs: int = 1):
         return make_cpu_vector_env(cfg, num_envs)
     from topovla_ms.collect import CollectConfig
     from topovla_ms.collect import make_env as make_task_env
-
     from topovla_ms.tasks import task_spec
 
     kwargs: dict[str, Any] = {"num_envs": int(num_envs), **task_spec(cfg.task).env_kwargs(cfg.mismatch_prob)}
@@ -536,7 +535,7 @@ def _read_trials(path: Path) -> list[dict]:
             rows.append(json.loads(line))
         except json.JSONDecodeError:
             if k == len(lines) - 1:  # a write cut short by a crash; that trial is simply run again
-                warnings.warn(f"{path}: ignoring a truncated last line")
+                warnings.warn(f"{path}: ignoring a truncated last line", stacklevel=2)
                 continue
             raise ValueError(f"{path} line {k + 1} is corrupt; delete the file to re-run all trials") from None
     return rows

@@ -7,8 +7,9 @@ pi0/pi0.5 and Qwen3-VL adapters and the scripted oracles are interchangeable.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import torch
 

@@ -19,8 +19,9 @@ from __future__ import annotations
 import enum
 import math
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -218,7 +219,7 @@ class Camera:
         return (int(self.height), int(self.width))
 
     @classmethod
-    def from_params(cls, params: Mapping[str, Any], image_size: Sequence[int]) -> "Camera":
+    def from_params(cls, params: Mapping[str, Any], image_size: Sequence[int]) -> Camera:
         """From ``env.unwrapped.scene_camera_params()`` or an episode's attrs (``camera_intrinsic`` / ``camera_extrinsic``)."""
         for k_key, e_key in (("intrinsic_cv", "extrinsic_cv"), ("camera_intrinsic", "camera_extrinsic")):
             if k_key in params and e_key in params:
@@ -227,11 +228,11 @@ class Camera:
         raise KeyError(f"camera params need intrinsic_cv/extrinsic_cv, got keys {sorted(params)}")
 
     @classmethod
-    def look_at(cls, eye, target, fov_y: float, image_size: Sequence[int], up=(0.0, 0.0, 1.0)) -> "Camera":
+    def look_at(cls, eye, target, fov_y: float, image_size: Sequence[int], up=(0.0, 0.0, 1.0)) -> Camera:
         h, w = _check_image_size(image_size)
         return cls(intrinsic_from_fov(fov_y, (h, w)), look_at_extrinsic(eye, target, up), h, w)
 
-    def index(self, i: int) -> "Camera":
+    def index(self, i: int) -> Camera:
         """The camera of env ``i`` when the parameters are batched (a no-op for a single camera)."""
         k = self.intrinsic_cv[i] if self.intrinsic_cv.ndim == 3 else self.intrinsic_cv
         e = self.extrinsic_cv[i] if self.extrinsic_cv.ndim == 3 else self.extrinsic_cv
@@ -537,7 +538,7 @@ class PromptStyle:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PromptStyle":
+    def from_dict(cls, d: Mapping[str, Any]) -> PromptStyle:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:

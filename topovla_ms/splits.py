@@ -21,7 +21,8 @@ must be labelled `test`, and `test` must stay inside its block.
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 SPLITS = ("val", "test")
 MAX_PIPELINE_SEEDS = 10  # pipeline seeds 0..9 keep their training blocks disjoint

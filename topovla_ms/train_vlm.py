@@ -21,8 +21,15 @@ from typing import Any
 
 import torch
 
-from topovla_ms.learners.train import (TrainConfig, TrainResult, check_run_sections, claim_output_dir,
-                                       find_resume_checkpoint, load_run_config, train)
+from topovla_ms.learners.train import (
+    TrainConfig,
+    TrainResult,
+    check_run_sections,
+    claim_output_dir,
+    find_resume_checkpoint,
+    load_run_config,
+    train,
+)
 
 # the repository's preset (an editable install), so the command works from any directory
 DEFAULT_CONFIG = str(Path(__file__).resolve().parents[1] / "configs" / "vlm" / "quickstart.yaml")

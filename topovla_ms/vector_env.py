@@ -17,7 +17,8 @@ tracks success itself and stops at its horizon, so no worker ever auto-resets mi
 from __future__ import annotations
 
 import functools
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -67,7 +68,7 @@ class CPUVectorTaskEnv:
     spec = None
 
     @property
-    def unwrapped(self) -> "CPUVectorTaskEnv":
+    def unwrapped(self) -> CPUVectorTaskEnv:
         return self
 
     def get_wrapper_attr(self, name: str) -> Any:  # what ManiSkill's find_max_episode_steps_value asks

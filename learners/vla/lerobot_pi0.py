@@ -31,9 +31,10 @@ import importlib
 import importlib.util
 import json
 import shutil
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -131,7 +132,7 @@ class LeRobotPiConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "LeRobotPiConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> LeRobotPiConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -523,7 +524,7 @@ class LeRobotPiPolicy(nn.Module):
         device: str | torch.device = "cpu",
         pretrained_path: str | Path | None = None,
         **overrides: Any,
-    ) -> "LeRobotPiPolicy":
+    ) -> LeRobotPiPolicy:
         """Load one of our checkpoints (or a run folder); ``pretrained_path`` relocates an adapter's base."""
         from topovla_ms.learners.checkpoint import resolve_checkpoint
 

@@ -19,6 +19,8 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
+from torch import nn
+
 from topovla_ms.learners.checkpoint import resolve_checkpoint
 from topovla_ms.learners.layers import (
     ConvImageEncoder,
@@ -32,8 +34,6 @@ from topovla_ms.learners.layers import (
 from topovla_ms.learners.text import InstructionEncoder
 from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
 from topovla_ms.learners.vla.processor import Processor
-from torch import nn
-
 from topovla_ms.policies import PolicyObservation
 
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+
 from topovla_ms.learners.text import HashTokenizer
 
 PROCESSOR_FILE = "processor.json"

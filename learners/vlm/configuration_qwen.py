@@ -4,8 +4,9 @@ default, the paper's value where it gives one."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 CALLS = ("hv", "waypoints")  # the two supervised example types / deployment calls f_hv and f_way
 LM_PROJECTIONS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -69,7 +70,7 @@ class QwenVLMConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "QwenVLMConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> QwenVLMConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

@@ -21,6 +21,8 @@ from typing import Self
 
 import torch
 import torch.nn.functional as F
+from torch import nn
+
 from topovla_ms.learners.checkpoint import resolve_checkpoint
 from topovla_ms.learners.layers import (
     ConvImageEncoder,
@@ -35,8 +37,6 @@ from topovla_ms.learners.vlm.configuration_native import (
     NativePeekVLMConfig,
     NativeVLMConfig,
 )
-from torch import nn
-
 from topovla_ms.peek import PEEK_KEYS
 
 

@@ -35,9 +35,10 @@ import copy
 import json
 import logging
 import shutil
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -195,7 +196,7 @@ class QwenVLM(nn.Module):
         device: str | torch.device = "cpu",
         base_model_path: str | Path | None = None,
         **overrides: Any,
-    ) -> "QwenVLM":
+    ) -> QwenVLM:
         """A base Qwen3-VL folder (a fresh LoRA is attached) or one of our checkpoints / run folders
         (adapter or full). ``overrides`` replace config fields; ``base_model_path`` relocates an
         adapter checkpoint's base model."""

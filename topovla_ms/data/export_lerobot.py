@@ -23,10 +23,11 @@ travel as non-observation columns (`hv`, `h_star`, `waypoints`, `waypoints_len`,
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 

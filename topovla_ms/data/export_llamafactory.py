@@ -18,9 +18,9 @@ is asked (`hv_question`, `waypoint_question`), so training and inference prompts
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 

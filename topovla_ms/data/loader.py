@@ -21,9 +21,10 @@ Batch fields follow docs/CONTRACTS.md ("Training batches"); `task_index` indexes
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,7 +32,14 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from topovla_ms.data.format import SOURCES, Dataset, Episode, EpisodeRecord
-from topovla_ms.peek import PEEK_KEYS, DEFAULT_PEEK_STYLE, PeekLabelConfig, PeekStyle, draw_peek_batch, episode_peek_labels, pack_peek
+from topovla_ms.peek import (
+    DEFAULT_PEEK_STYLE,
+    PeekLabelConfig,
+    PeekStyle,
+    draw_peek_batch,
+    episode_peek_labels,
+    pack_peek,
+)
 from topovla_ms.prompts import Camera
 
 PromptFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]

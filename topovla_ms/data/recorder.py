@@ -20,7 +20,8 @@ steps of that env are ignored, which is how ManiSkill's own `RecordEpisode` cuts
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch

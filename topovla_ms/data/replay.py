@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import multiprocessing as mp
 
-import topovla_ms.tasks  # noqa: F401  (registers TopoBoxPickup-v1, ... in gymnasium)
 from mani_skill.trajectory.replay_trajectory import main, parse_args
+
+import topovla_ms.tasks  # noqa: F401  (registers TopoBoxPickup-v1, ... in gymnasium)
 
 if __name__ == "__main__":
     mp.set_start_method("spawn")  # as the original: worker processes re-import this module, so envs register
