@@ -52,23 +52,39 @@ def main() -> None:
         t_write = (time.perf_counter() - t0) / args.episodes
         t_read, _ = timeit(lambda: read_episode(root / "ep_000000.h5"), 5)
         mb = sum(p.stat().st_size for p in root.glob("*.h5")) / args.episodes / 2**20
-        print(f"episode of {args.steps} steps at {args.size}x{args.size}: write {t_write * 1e3:.0f} ms, "
-              f"read {t_read * 1e3:.0f} ms, {mb:.1f} MiB on disk")
+        print(
+            f"episode of {args.steps} steps at {args.size}x{args.size}: write {t_write * 1e3:.0f} ms, "
+            f"read {t_read * 1e3:.0f} ms, {mb:.1f} MiB on disk"
+        )
 
         t0 = time.perf_counter()
         cfg = LoaderConfig(image_size=(args.size, args.size), batch_size=args.batch, scratch_dir=str(Path(tmp) / "mm"))
         buf, info = build_replay_buffer(root, cfg)
         t_build = time.perf_counter() - t0
-        print(f"replay buffer: {info.num_frames} frames from {info.num_episodes} episodes built in {t_build:.1f} s "
-              f"({info.num_frames / t_build:.0f} frames/s)")
-        raw, _ = build_replay_buffer(root, LoaderConfig(image_size=(args.size, args.size), batch_size=args.batch,
-                                                        draw_prompts=False, scratch_dir=str(Path(tmp) / "mm2")))
+        print(
+            f"replay buffer: {info.num_frames} frames from {info.num_episodes} episodes built in {t_build:.1f} s "
+            f"({info.num_frames / t_build:.0f} frames/s)"
+        )
+        raw, _ = build_replay_buffer(
+            root,
+            LoaderConfig(
+                image_size=(args.size, args.size),
+                batch_size=args.batch,
+                draw_prompts=False,
+                scratch_dir=str(Path(tmp) / "mm2"),
+            ),
+        )
         med, best = timeit(raw.sample, args.repeats)
-        print(f"sample batch {args.batch} @ {args.size}x{args.size}, no prompts:   median {med * 1e3:.1f} ms (min {best * 1e3:.1f})")
+        print(
+            f"sample batch {args.batch} @ {args.size}x{args.size}, no prompts:   "
+            f"median {med * 1e3:.1f} ms (min {best * 1e3:.1f})"
+        )
         med, best = timeit(buf.sample, args.repeats)
         n_prompted = float((buf.sample()["waypoints_len"] > 0).float().mean())
-        print(f"sample batch {args.batch} @ {args.size}x{args.size}, with prompts: median {med * 1e3:.1f} ms "
-              f"(min {best * 1e3:.1f}; ~{n_prompted:.0%} of frames prompted)")
+        print(
+            f"sample batch {args.batch} @ {args.size}x{args.size}, with prompts: median {med * 1e3:.1f} ms "
+            f"(min {best * 1e3:.1f}; ~{n_prompted:.0%} of frames prompted)"
+        )
 
 
 if __name__ == "__main__":

@@ -81,13 +81,13 @@ def _optional_references():
         from pyknotid.spacecurves import Link
 
         refs["pyknotid (2|Lk|)"] = lambda a, b: [Link([x, y]).linking_number() for x, y in zip(a, b)]
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         print(f"pyknotid: not usable here ({type(e).__name__}: {e})", file=sys.stderr)
     try:  # pragma: no cover - optional
         import topoly
 
         refs["topoly gln"] = lambda a, b: [topoly.gln(x.tolist(), y.tolist()) for x, y in zip(a, b)]
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         print(f"topoly: not usable here ({type(e).__name__}: {e})", file=sys.stderr)
     return refs
 
@@ -140,8 +140,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"done B={B} N=M={n}", file=sys.stderr, flush=True)
 
     load = os.getloadavg()
-    print(f"torch {torch.__version__}, {args.threads} intra-op thread(s), {os.cpu_count()} CPUs, "
-          f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
+    print(
+        f"torch {torch.__version__}, {args.threads} intra-op thread(s), {os.cpu_count()} CPUs, "
+        f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}"
+    )
     if compile_s is not None:
         print(f"compiled backend: first call (trace + compile, or load from inductor's disk cache) {compile_s:.1f} s")
     print()

@@ -20,8 +20,14 @@ import topovla_ms.tasks as tasks
 from topovla_ms.planning.oracle import make_oracle
 
 
-def run(task: str, episodes: int, seed_offset: int = 0, mismatch_prob: float | None = None,
-        noise_std: float = 0.0, verbose: bool = False) -> dict:
+def run(
+    task: str,
+    episodes: int,
+    seed_offset: int = 0,
+    mismatch_prob: float | None = None,
+    noise_std: float = 0.0,
+    verbose: bool = False,
+) -> dict:
     if task not in tasks.TASKS:
         raise SystemExit(f"unknown task {task!r}; known: {sorted(tasks.TASKS)}")
     env_id = tasks.TASKS[task]
@@ -49,9 +55,15 @@ def run(task: str, episodes: int, seed_offset: int = 0, mismatch_prob: float | N
     dt = time.perf_counter() - t0
     env.close()
     n_ok = sum(r[0] for r in results)
-    return dict(task=task, episodes=episodes, successes=n_ok, rate=n_ok / episodes,
-                mean_steps_success=sum(r[1] for r in results if r[0]) / max(n_ok, 1),
-                ever_hv_correct=sum(r[2] for r in results) / episodes, seconds=dt)
+    return dict(
+        task=task,
+        episodes=episodes,
+        successes=n_ok,
+        rate=n_ok / episodes,
+        mean_steps_success=sum(r[1] for r in results if r[0]) / max(n_ok, 1),
+        ever_hv_correct=sum(r[2] for r in results) / episodes,
+        seconds=dt,
+    )
 
 
 def main() -> None:
@@ -59,16 +71,23 @@ def main() -> None:
     ap.add_argument("--task", required=True, choices=sorted(tasks.TASKS))
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed-offset", type=int, default=0)
-    ap.add_argument("--mismatch-prob", type=float, default=None,
-                    help="Box Pickup only: override the env's mismatch_prob (default: the env's, 0)")
+    ap.add_argument(
+        "--mismatch-prob",
+        type=float,
+        default=None,
+        help="Box Pickup only: override the env's mismatch_prob (default: the env's, 0)",
+    )
     ap.add_argument("--noise-std", type=float, default=0.0)
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
     r = run(args.task, args.episodes, args.seed_offset, args.mismatch_prob, args.noise_std, args.verbose)
-    print(f"{r['task']}: {r['successes']}/{r['episodes']} = {100 * r['rate']:.0f}% success, "
-          f"{r['mean_steps_success']:.0f} steps per successful episode, ever h^v = h* in "
-          f"{100 * r['ever_hv_correct']:.0f}%, {r['seconds']:.0f} s ({60 * r['episodes'] / r['seconds']:.1f} episodes/min)")
+    print(
+        f"{r['task']}: {r['successes']}/{r['episodes']} = {100 * r['rate']:.0f}% success, "
+        f"{r['mean_steps_success']:.0f} steps per successful episode, ever h^v = h* in "
+        f"{100 * r['ever_hv_correct']:.0f}%, {r['seconds']:.0f} s "
+        f"({60 * r['episodes'] / r['seconds']:.1f} episodes/min)"
+    )
 
 
 if __name__ == "__main__":

@@ -48,8 +48,11 @@ def main() -> None:
         data = Path(tmp.name) / "data"
         w = DatasetWriter(data, {"bench": "peek"})
         for i in range(args.episodes):
-            w.add(synthetic_episode(args.steps, seed=i, image_size=(args.image, args.image), object_points=17,
-                                    with_env_states=False))
+            w.add(
+                synthetic_episode(
+                    args.steps, seed=i, image_size=(args.image, args.image), object_points=17, with_env_states=False
+                )
+            )
     ds = Dataset(data)
     eps = [ds.read(r, load_env_states=False) for r in ds.stored()]
     frames = sum(e.length for e in eps)
@@ -58,8 +61,10 @@ def main() -> None:
         episode_peek_fields(e, LoaderConfig(prompts="peek"))
     label_s = time.perf_counter() - t
     print(f"{len(eps)} episodes, {frames} frames ({'recorded: ' + str(args.data) if args.data else 'synthetic'})")
-    print(f"PEEK labels (episode_peek_fields): {1000 * label_s / len(eps):.0f} ms / episode, "
-          f"{1000 * label_s / frames:.2f} ms / frame")
+    print(
+        f"PEEK labels (episode_peek_fields): {1000 * label_s / len(eps):.0f} ms / episode, "
+        f"{1000 * label_s / frames:.2f} ms / frame"
+    )
     for mode in ("ours", "peek"):
         cfg = LoaderConfig(prompts=mode, image_size=(args.size, args.size), batch_size=args.batch)
         t = time.perf_counter()

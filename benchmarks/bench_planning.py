@@ -45,7 +45,7 @@ def box_pickup_queries(n: int, margin: float, seed: int = 0):
     from topovla_ms.tasks.box_pickup import TopoBoxPickupEnv as E
 
     g = torch.Generator().manual_seed(seed)
-    u = lambda a, b: a + (b - a) * float(torch.rand((), generator=g))  # noqa: E731
+    u = lambda a, b: a + (b - a) * float(torch.rand((), generator=g))
     lay = BimanualLayout.from_env_class(E)
     out = []
     for i in range(n):
@@ -54,8 +54,12 @@ def box_pickup_queries(n: int, margin: float, seed: int = 0):
         bx, by, yaw = gx + u(*E.box_gap_range), u(*E.box_y_range), u(*E.box_yaw_range)
         kin = PandaKinematics(lay.base_pose(1))
         kin_l = PandaKinematics(lay.base_pose(0))
-        q_left = _ik_start(kin_l, torch.tensor([gx - u(0.08, 0.18), 0.35, u(0.18, 0.32)]), forward_quat(0.0), FORWARD_SEED)
-        tgt = torch.tensor([gx + u(0.05, 0.09), -(p - 0.06) + u(0, p - 0.05), u(0.12, zc - 0.13)])  # as the env's mismatch
+        q_left = _ik_start(
+            kin_l, torch.tensor([gx - u(0.08, 0.18), 0.35, u(0.18, 0.32)]), forward_quat(0.0), FORWARD_SEED
+        )
+        tgt = torch.tensor(
+            [gx + u(0.05, 0.09), -(p - 0.06) + u(0, p - 0.05), u(0.12, zc - 0.13)]
+        )  # as the env's mismatch
         base = lay.base_pose(1)[:3]
         yw = math.atan2(float(tgt[1] - base[1]), float(tgt[0] - base[0]))
         s0 = FORWARD_SEED.clone()
@@ -63,10 +67,23 @@ def box_pickup_queries(n: int, margin: float, seed: int = 0):
         q0 = _ik_start(kin, tgt, forward_quat(yw), s0)
         if q0 is None or q_left is None:
             continue
-        prims = lay.primitives() + box_pickup_primitives(
-            gx, p, zc, (bx, by, yaw), post_half=E.post_half, box_half_size=E.box_half_size, handle_outer_y=E.handle_outer_y,
-            handle_bottom_z=E.handle_bottom_z, handle_top_z=E.handle_top_z, bar_half=E.bar_half, bar_half_depth=E.bar_half_depth,
-        ) + other_arm_obstacles(lay, 0, q_left)
+        prims = (
+            lay.primitives()
+            + box_pickup_primitives(
+                gx,
+                p,
+                zc,
+                (bx, by, yaw),
+                post_half=E.post_half,
+                box_half_size=E.box_half_size,
+                handle_outer_y=E.handle_outer_y,
+                handle_bottom_z=E.handle_bottom_z,
+                handle_top_z=E.handle_top_z,
+                bar_half=E.bar_half,
+                bar_half_depth=E.bar_half_depth,
+            )
+            + other_arm_obstacles(lay, 0, q_left)
+        )
         cc = CollisionChecker(kin, CollisionWorld(prims), config=CollisionConfig(margin=margin))
         # in front of the right handle's opening, outside the right post
         y_handle = (E.box_half_size[1] + E.handle_outer_y - E.bar_half) / 2
@@ -78,7 +95,7 @@ def box_pickup_queries(n: int, margin: float, seed: int = 0):
 
 def cable_threading_queries(n: int, margin: float, seed: int = 1):
     g = torch.Generator().manual_seed(seed)
-    u = lambda a, b: a + (b - a) * float(torch.rand((), generator=g))  # noqa: E731
+    u = lambda a, b: a + (b - a) * float(torch.rand((), generator=g))
     lay = BimanualLayout()
     out = []
     for _ in range(n):
@@ -108,9 +125,11 @@ def run_queries(name, queries, cfg: JTRRTConfig, oriented: bool):
             lengths.append(res.ee_path_length())
     q = sorted(times)
     p95 = q[min(len(q) - 1, int(math.ceil(0.95 * len(q))) - 1)]
-    print(f"{name:38s} n={len(queries):3d} success={ok / max(len(queries), 1):6.1%} "
-          f"median={statistics.median(times):.2f}s p95={p95:.2f}s "
-          f"ee_path={statistics.median(lengths) if lengths else float('nan'):.2f}m")
+    print(
+        f"{name:38s} n={len(queries):3d} success={ok / max(len(queries), 1):6.1%} "
+        f"median={statistics.median(times):.2f}s p95={p95:.2f}s "
+        f"ee_path={statistics.median(lengths) if lengths else float('nan'):.2f}m"
+    )
 
 
 def bench_ik(batch: int, seeds: int):
@@ -120,10 +139,14 @@ def bench_ik(batch: int, seeds: int):
     T = kin.tcp_pose(q)
     for oriented in (False, True):
         t = time.perf_counter()
-        r = solve_ik(kin, T[:, :3, 3], matrix_to_quat(T[:, :3, :3]) if oriented else None, config=IKConfig(num_seeds=seeds))
+        r = solve_ik(
+            kin, T[:, :3, 3], matrix_to_quat(T[:, :3, :3]) if oriented else None, config=IKConfig(num_seeds=seeds)
+        )
         dt = time.perf_counter() - t
-        print(f"IK {'pose' if oriented else 'position':8s} batch={batch} seeds={seeds}: {batch / dt:8.1f} solves/s, "
-              f"success={r.success.float().mean():.1%}, all within limits={bool(kin.within_limits(r.q).all())}")
+        print(
+            f"IK {'pose' if oriented else 'position':8s} batch={batch} seeds={seeds}: {batch / dt:8.1f} solves/s, "
+            f"success={r.success.float().mean():.1%}, all within limits={bool(kin.within_limits(r.q).all())}"
+        )
 
 
 def main() -> None:

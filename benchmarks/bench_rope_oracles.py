@@ -42,14 +42,22 @@ def main() -> None:
             _, _, _, trunc, info = env.step(oracle.act(env))
             if bool(oracle.done.all()) or bool(torch.as_tensor(trunc).any()):
                 break
-        row = dict(seed=seed, success=bool(info["success"]), steps=t + 1, hv=int(info["hv"]),
-                   tip_to_goal=float(info["tip_to_goal"]), seconds=round(time.time() - t0, 2))
+        row = dict(
+            seed=seed,
+            success=bool(info["success"]),
+            steps=t + 1,
+            hv=int(info["hv"]),
+            tip_to_goal=float(info["tip_to_goal"]),
+            seconds=round(time.time() - t0, 2),
+        )
         rows.append(row)
         print(row, flush=True)
     n = len(rows)
     ok = sum(r["success"] for r in rows)
-    print(f"{args.task}: success {ok}/{n} = {100.0 * ok / n:.0f}%, mean steps {sum(r['steps'] for r in rows) / n:.0f}, "
-          f"mean wall {sum(r['seconds'] for r in rows) / n:.1f} s/episode (seeds {args.seed}..{args.seed + n - 1})")
+    print(
+        f"{args.task}: success {ok}/{n} = {100.0 * ok / n:.0f}%, mean steps {sum(r['steps'] for r in rows) / n:.0f}, "
+        f"mean wall {sum(r['seconds'] for r in rows) / n:.1f} s/episode (seeds {args.seed}..{args.seed + n - 1})"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -110,8 +110,11 @@ def bench_frames(env_ids: list[str], size: int, frames: int, details: list[str],
     for env_id in env_ids:
         ours = env_id.startswith("Topo")
         for detail in details if ours else ["-"]:
-            kw = dict(camera_width=size, camera_height=size, render_detail=detail) if ours else dict(
-                sensor_configs=dict(width=size, height=size))
+            kw = (
+                dict(camera_width=size, camera_height=size, render_detail=detail)
+                if ours
+                else dict(sensor_configs=dict(width=size, height=size))
+            )
             env = gym.make(env_id, obs_mode="rgb", sim_backend="physx_cpu", num_envs=1, **kw)
             env.reset(seed=0)
             for _ in range(3):  # shader / pipeline warm-up
@@ -153,7 +156,10 @@ def main() -> None:
         print(f"| env | render_detail | triangles in the scene | frame | / {FRAME_BASELINE} |")
         print("| --- | --- | --- | --- | --- |")
         for r in rows:
-            print(f"| {r['env']} | {r['detail']} | {r['triangles']:,} | {r['frame_ms']:.1f} ms | {r['frame_ms'] / ref:.2f}x |")
+            print(
+                f"| {r['env']} | {r['detail']} | {r['triangles']:,} | {r['frame_ms']:.1f} ms "
+                f"| {r['frame_ms'] / ref:.2f}x |"
+            )
 
 
 def _step_table(rows: list[dict]) -> None:

@@ -26,9 +26,11 @@ from topovla_ms.policies import PolicyObservation
 
 def batch(b: int, cfg, raw: int) -> TensorDict:
     return TensorDict(
-        rgb=torch.randint(0, 255, (b, raw, raw, 3), dtype=torch.uint8), state=torch.randn(b, cfg.state_dim),
+        rgb=torch.randint(0, 255, (b, raw, raw, 3), dtype=torch.uint8),
+        state=torch.randn(b, cfg.state_dim),
         action_chunk=torch.rand(b, cfg.chunk_size, cfg.action_dim) * 2 - 1,
-        action_is_pad=torch.zeros(b, cfg.chunk_size, dtype=torch.bool), task_index=torch.zeros(b, dtype=torch.long),
+        action_is_pad=torch.zeros(b, cfg.chunk_size, dtype=torch.bool),
+        task_index=torch.zeros(b, dtype=torch.long),
         batch_size=[b],
     )
 
@@ -57,8 +59,10 @@ def main() -> None:
     stats = Processor.compute_stats([data])
     proc = Processor(cfg.image_size, ["pick up the box by its handles"], state_stats=stats[0], action_stats=stats[1])
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    print(f"# {args.config}: image {cfg.image_size}, dim {cfg.dim}, objective {cfg.objective}, batch {bs}, "
-          f"{precision}, device {name}")
+    print(
+        f"# {args.config}: image {cfg.image_size}, dim {cfg.dim}, objective {cfg.objective}, batch {bs}, "
+        f"{precision}, device {name}"
+    )
     for threads in args.threads:
         torch.set_num_threads(threads)
         torch.manual_seed(0)
@@ -83,8 +87,11 @@ def main() -> None:
         policy = NativeVLAPolicy(model, proc, device)
         results = []
         for b in (1, 8):
-            obs = PolicyObservation(data["rgb"][:b].repeat(max(1, b // bs + 1), 1, 1, 1)[:b], data["state"][:b].repeat(b, 1)[:b],
-                                    ["pick up the box by its handles"] * b)
+            obs = PolicyObservation(
+                data["rgb"][:b].repeat(max(1, b // bs + 1), 1, 1, 1)[:b],
+                data["state"][:b].repeat(b, 1)[:b],
+                ["pick up the box by its handles"] * b,
+            )
             policy.act(obs)
             ct = []
             for _ in range(args.calls):
@@ -96,8 +103,10 @@ def main() -> None:
                 ct.append(time.perf_counter() - t)
             results.append((b, statistics.median(ct)))
         inf = ", ".join(f"B={b}: {1 / c:.1f} calls/s = {b / c:.1f} chunks/s ({c * 1e3:.0f} ms)" for b, c in results)
-        print(f"threads {threads}: {n_params / 1e6:.2f} M params | train {bs / step:.1f} samples/s "
-              f"({step * 1e3:.0f} ms/step median of {args.steps}) | inference {inf}")
+        print(
+            f"threads {threads}: {n_params / 1e6:.2f} M params | train {bs / step:.1f} samples/s "
+            f"({step * 1e3:.0f} ms/step median of {args.steps}) | inference {inf}"
+        )
 
 
 if __name__ == "__main__":

@@ -90,8 +90,15 @@ def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
     from topovla_ms.evaluate import EvalConfig, MethodSpec, _Runner
     from topovla_ms.report import wilson_interval
 
-    cfg = EvalConfig(task=args.task, trials=args.trials, seed=args.seed, mismatch_prob=0.0,
-                     image_size=args.image_size, videos=0, max_steps=args.max_steps)
+    cfg = EvalConfig(
+        task=args.task,
+        trials=args.trials,
+        seed=args.seed,
+        mismatch_prob=0.0,
+        image_size=args.image_size,
+        videos=0,
+        max_steps=args.max_steps,
+    )
     seeds = [args.seed + i for i in range(args.trials)]
     runner = _Runner(cfg)
     rows = []
@@ -131,9 +138,18 @@ def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
                 runner.methods.clear()  # one checkpoint's models at a time
                 k = sum(bool(done[s]["success"]) for s in seeds)
                 lo, hi = wilson_interval(k, len(seeds))
-                rows.append({"variant": variant, "step": step, "train_s": elapsed_at(out, step), "trials": len(seeds),
-                             "successes": int(k), "success": k / max(1, len(seeds)), "ci95": [lo, hi],
-                             "mean_length": sum(done[s]["length"] for s in seeds) / max(1, len(seeds))})
+                rows.append(
+                    {
+                        "variant": variant,
+                        "step": step,
+                        "train_s": elapsed_at(out, step),
+                        "trials": len(seeds),
+                        "successes": int(k),
+                        "success": k / max(1, len(seeds)),
+                        "ci95": [lo, hi],
+                        "mean_length": sum(done[s]["length"] for s in seeds) / max(1, len(seeds)),
+                    }
+                )
                 print(f"[curve] {variant} step {step}: {k}/{len(seeds)}", flush=True)
                 _write(out, args, rows)
     finally:
@@ -142,13 +158,21 @@ def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
 
 
 def _write(out: Path, args: argparse.Namespace, rows: list[dict]) -> None:
-    meta = {"task": args.task, "data": [str(d) for d in args.data], "config": str(args.config), "set": args.set,
-            "split": "val", "seed": args.seed, "mismatch_prob": 0.0, "image_size": args.image_size}
+    meta = {
+        "task": args.task,
+        "data": [str(d) for d in args.data],
+        "config": str(args.config),
+        "set": args.set,
+        "split": "val",
+        "seed": args.seed,
+        "mismatch_prob": 0.0,
+        "image_size": args.image_size,
+    }
     try:
         from topovla_ms.data.format import Dataset
 
         meta["demonstrations"] = sum(len(Dataset(d).stored()) for d in args.data)
-    except Exception:  # noqa: BLE001 - the count is informative only
+    except Exception:
         pass
     (out / "curve.json").write_text(json.dumps({"meta": meta, "points": rows}, indent=1))
     import matplotlib

@@ -26,9 +26,13 @@ def batch(b: int, cfg) -> TensorDict:
     n = torch.where(torch.arange(b) % 2 == 0, 4, 0)
     return TensorDict(
         rgb=torch.randint(0, 255, (b, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8),
-        task_index=torch.zeros(b, dtype=torch.long), hv=torch.tensor(cfg.hv_values)[torch.arange(b) % len(cfg.hv_values)],
-        h_star=torch.full((b,), cfg.hv_values[0]), waypoints=torch.rand(b, cfg.max_waypoints, 2), waypoints_len=n,
-        prompt_kind=(n > 0).long(), batch_size=[b],
+        task_index=torch.zeros(b, dtype=torch.long),
+        hv=torch.tensor(cfg.hv_values)[torch.arange(b) % len(cfg.hv_values)],
+        h_star=torch.full((b,), cfg.hv_values[0]),
+        waypoints=torch.rand(b, cfg.max_waypoints, 2),
+        waypoints_len=n,
+        prompt_kind=(n > 0).long(),
+        batch_size=[b],
     )
 
 
@@ -88,11 +92,16 @@ def main() -> None:
         rgb = data["rgb"][:1]
         with auto:
             hv_s = timed(lambda: policy.predict_hv(rgb, ins), args.calls, device)
-            wp_s = timed(lambda: policy.predict_waypoints(rgb, ins, torch.tensor([cfg.hv_values[0]]), cfg.hv_values[0]),
-                         args.calls, device)
-        print(f"threads {threads}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f} M params | train "
-              f"{bs / step_s:.1f} examples/s ({step_s * 1e3:.0f} ms/step) | f_hv {1 / hv_s:.1f} calls/s, "
-              f"f_way {1 / wp_s:.1f} calls/s (B=1; both calls per policy update: {1 / (hv_s + wp_s):.1f}/s)")
+            wp_s = timed(
+                lambda: policy.predict_waypoints(rgb, ins, torch.tensor([cfg.hv_values[0]]), cfg.hv_values[0]),
+                args.calls,
+                device,
+            )
+        print(
+            f"threads {threads}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f} M params | train "
+            f"{bs / step_s:.1f} examples/s ({step_s * 1e3:.0f} ms/step) | f_hv {1 / hv_s:.1f} calls/s, "
+            f"f_way {1 / wp_s:.1f} calls/s (B=1; both calls per policy update: {1 / (hv_s + wp_s):.1f}/s)"
+        )
 
 
 if __name__ == "__main__":

@@ -41,18 +41,29 @@ def main() -> None:
     p.add_argument("--out", default="runs/bench_vlm_eval")
     a = p.parse_args()
     out = Path(a.out)
-    common = {"image_size": a.image_size, "oracle_steps": a.oracle_steps, "mismatch_prob": default_mismatch_prob(a.task)}
+    common = {
+        "image_size": a.image_size,
+        "oracle_steps": a.oracle_steps,
+        "mismatch_prob": default_mismatch_prob(a.task),
+    }
     timings = {}
     t = time.perf_counter()
-    train_dir = sample_configurations(a.task, a.train_configs, 2 * HELDOUT_SEED, out=out / "train_configs", progress=True,
-                                      **common)
+    train_dir = sample_configurations(
+        a.task, a.train_configs, 2 * HELDOUT_SEED, out=out / "train_configs", progress=True, **common
+    )
     timings["sample_train_s"] = time.perf_counter() - t
     t = time.perf_counter()
     test_steps = a.oracle_steps if a.test_oracle_steps is None else a.test_oracle_steps
     tag = f"test_configs_o{test_steps}" + ("_dr" if a.test_domain_randomization else "")
-    test_dir = sample_configurations(a.task, a.test_configs, HELDOUT_SEED, out=out / tag, progress=True,
-                                     **{**common, "oracle_steps": test_steps},
-                                     domain_randomization=a.test_domain_randomization)
+    test_dir = sample_configurations(
+        a.task,
+        a.test_configs,
+        HELDOUT_SEED,
+        out=out / tag,
+        progress=True,
+        **{**common, "oracle_steps": test_steps},
+        domain_randomization=a.test_domain_randomization,
+    )
     timings["sample_test_s"] = time.perf_counter() - t
 
     from topovla_ms.train_vlm import train_vlm

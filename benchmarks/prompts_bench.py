@@ -46,14 +46,18 @@ def main() -> None:
     kinds = torch.tensor([1 + i % 2 for i in range(b)])
     t = best_of(lambda: draw_prompts(imgs, w, n, kinds), a.repeats)
     print(f"draw_prompts        B={b} {s}x{s}, 8 waypoints: {t * 1e3:8.2f} ms/batch  {t / b * 1e6:8.1f} us/image")
-    packed = pack_peek([PeekPrompt(paths=(seqs[i],), mask_points=torch.rand(12, 2, generator=g)) for i in range(b)], max_mask_points=16)
+    packed = pack_peek(
+        [PeekPrompt(paths=(seqs[i],), mask_points=torch.rand(12, 2, generator=g)) for i in range(b)], max_mask_points=16
+    )
     t = best_of(lambda: draw_peek_batch(imgs, packed), a.repeats)
     print(f"draw_peek_batch     B={b} {s}x{s}, 12 mask pts:  {t * 1e3:8.2f} ms/batch  {t / b * 1e6:8.1f} us/image")
     texts = [format_waypoints(x) for x in seqs]
     t = best_of(lambda: [parse_waypoints(x) for x in texts], a.repeats)
     print(f"parse_waypoints     {b} outputs:                 {t * 1e3:8.2f} ms        {t / b * 1e6:8.1f} us/output")
     cam = Camera.look_at((1.05, -0.55, 0.85), (0.35, 0.0, 0.1), 0.95, (s, s))
-    traj = torch.from_numpy(np.stack([np.linspace(0.2, 0.5, 200), np.sin(np.linspace(0, 3, 200)) * 0.2, np.full(200, 0.2)], -1))
+    traj = torch.from_numpy(
+        np.stack([np.linspace(0.2, 0.5, 200), np.sin(np.linspace(0, 3, 200)) * 0.2, np.full(200, 0.2)], -1)
+    )
     t = best_of(lambda: episode_waypoints(PromptKind.CORRECTION, traj, cam), a.repeats)
     print(f"episode_waypoints   T=200 correction frames:     {t * 1e3:8.2f} ms/episode")
 

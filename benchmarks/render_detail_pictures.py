@@ -22,8 +22,16 @@ import topovla_ms.tasks as tasks
 
 
 def _frames(env_id: str, detail: str, seeds: list[int], dr: bool, size: int) -> list[np.ndarray]:
-    env = gym.make(env_id, obs_mode="rgb", sim_backend="physx_cpu", num_envs=1, camera_width=size,
-                   camera_height=size, render_detail=detail, domain_randomization=dr)
+    env = gym.make(
+        env_id,
+        obs_mode="rgb",
+        sim_backend="physx_cpu",
+        num_envs=1,
+        camera_width=size,
+        camera_height=size,
+        render_detail=detail,
+        domain_randomization=dr,
+    )
     try:
         out = []
         for s in seeds:
@@ -35,8 +43,9 @@ def _frames(env_id: str, detail: str, seeds: list[int], dr: bool, size: int) -> 
 
 
 def _closeup(env_id: str, detail: str) -> np.ndarray:
-    env = gym.make(env_id, obs_mode="state", sim_backend="physx_cpu", num_envs=1, render_mode="rgb_array",
-                   render_detail=detail)
+    env = gym.make(
+        env_id, obs_mode="state", sim_backend="physx_cpu", num_envs=1, render_mode="rgb_array", render_detail=detail
+    )
     try:
         env.reset(seed=0)
         return np.asarray(env.render()[0].cpu().numpy())[..., :3]
@@ -70,8 +79,10 @@ def main() -> None:
                 pic = _side_by_side(full[0], low[0], 3)
                 cv2.imwrite(os.path.join(args.out, f"{name}.png"), pic[..., ::-1])
         worst = max(diffs[False] + diffs[True])
-        print(f"| {name} | {np.mean(diffs[False]):.2f} / 255 | {np.mean(diffs[True]):.2f} / 255 | {worst:.2f} / 255 |",
-              flush=True)
+        print(
+            f"| {name} | {np.mean(diffs[False]):.2f} / 255 | {np.mean(diffs[True]):.2f} / 255 | {worst:.2f} / 255 |",
+            flush=True,
+        )
     a, b = _closeup(tasks.TASKS["box_pickup"], "full"), _closeup(tasks.TASKS["box_pickup"], "low")
     cv2.imwrite(os.path.join(args.out, "box_pickup_closeup.png"), np.concatenate([a, b], 1)[..., ::-1])
 

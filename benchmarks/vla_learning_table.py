@@ -15,17 +15,21 @@ from pathlib import Path
 
 
 def rows(root: Path) -> list[str]:
-    out = ["| task | run | weights | demos | steps | train min | nominal success | 95 % CI | mean length |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    out = [
+        "| task | run | weights | demos | steps | train min | nominal success | 95 % CI | mean length |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for f in sorted(root.glob("*/curve.json")):
         d = json.loads(f.read_text())
         m = d["meta"]
         for p in sorted(d["points"], key=lambda p: (p["step"], p["variant"])):
             lo, hi = p["ci95"]
             mins = f"{p['train_s'] / 60:.1f}" if p.get("train_s") else "-"
-            out.append(f"| {m['task']} | {f.parent.name} | {p['variant']} | {m.get('demonstrations', '?')} | {p['step']} | "
-                       f"{mins} | {p['successes']}/{p['trials']} ({100 * p['success']:.0f} %) | "
-                       f"[{100 * lo:.0f}, {100 * hi:.0f}] | {p.get('mean_length', float('nan')):.0f} |")
+            out.append(
+                f"| {m['task']} | {f.parent.name} | {p['variant']} | {m.get('demonstrations', '?')} | {p['step']} | "
+                f"{mins} | {p['successes']}/{p['trials']} ({100 * p['success']:.0f} %) | "
+                f"[{100 * lo:.0f}, {100 * hi:.0f}] | {p.get('mean_length', float('nan')):.0f} |"
+            )
     return out
 
 
@@ -43,9 +47,18 @@ def plot(root: Path, png: Path) -> None:
         for r in (r for r in runs if r["meta"]["task"] == task):
             pts = sorted((p for p in r["points"] if p["variant"] == "ema"), key=lambda p: p["step"])
             y = [100 * p["success"] for p in pts]
-            err = [[100 * (p["success"] - p["ci95"][0]) for p in pts], [100 * (p["ci95"][1] - p["success"]) for p in pts]]
-            ax.errorbar([p["step"] for p in pts], y, yerr=err, marker="o", capsize=3,
-                        label=f"{r['name']} ({r['meta'].get('demonstrations', '?')} demos)")
+            err = [
+                [100 * (p["success"] - p["ci95"][0]) for p in pts],
+                [100 * (p["ci95"][1] - p["success"]) for p in pts],
+            ]
+            ax.errorbar(
+                [p["step"] for p in pts],
+                y,
+                yerr=err,
+                marker="o",
+                capsize=3,
+                label=f"{r['name']} ({r['meta'].get('demonstrations', '?')} demos)",
+            )
         ax.set_title(task)
         ax.set_xlabel("optimizer steps (batch 32)")
         ax.set_ylim(-2, 102)

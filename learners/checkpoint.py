@@ -40,7 +40,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
             if (target / CONFIG_FILE).is_file():
                 return target
             raise FileNotFoundError(f"{latest} names {target}, which holds no {CONFIG_FILE}")
-    raise FileNotFoundError(f"{p} is not a checkpoint (no {CONFIG_FILE}) nor a run folder with checkpoints/{LATEST_FILE}")
+    raise FileNotFoundError(
+        f"{p} is not a checkpoint (no {CONFIG_FILE}) nor a run folder with checkpoints/{LATEST_FILE}"
+    )
 
 
 def read_config(path: str | Path) -> dict[str, Any]:
@@ -87,8 +89,11 @@ def load_weights(model: nn.Module, path: str | Path) -> None:
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
-    shape = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-             for k in own if k in state and state[k].shape != own[k].shape]
+    shape = [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in state and state[k].shape != own[k].shape
+    ]
     if missing or unexpected or shape:
         parts = []
         if missing:

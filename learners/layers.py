@@ -78,9 +78,7 @@ class ConvImageEncoder(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if image.ndim != 4 or image.shape[1] != 3 or image.shape[-1] != self.image_size:
-            raise ValueError(
-                f"expected image [B, 3, {self.image_size}, {self.image_size}], got {tuple(image.shape)}"
-            )
+            raise ValueError(f"expected image [B, 3, {self.image_size}, {self.image_size}], got {tuple(image.shape)}")
         x = self.proj(self.net((image - 0.5) / 0.25))
         return x.flatten(2).transpose(1, 2) + self.pos
 
@@ -103,8 +101,9 @@ def random_shift(image: torch.Tensor, pad: int) -> torch.Tensor:
     arange = torch.linspace(-1.0 + eps, 1.0 - eps, h + 2 * pad, device=image.device, dtype=image.dtype)[:h]
     base = torch.stack(torch.meshgrid(arange, arange, indexing="xy"), -1)[None].expand(b, -1, -1, -1)
     shift = torch.randint(0, 2 * pad + 1, (b, 1, 1, 2), device=image.device).to(image.dtype) * (2.0 * eps)
-    return torch.nn.functional.grid_sample(padded, base + shift, mode="nearest", padding_mode="zeros",
-                                           align_corners=False)
+    return torch.nn.functional.grid_sample(
+        padded, base + shift, mode="nearest", padding_mode="zeros", align_corners=False
+    )
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -131,9 +130,13 @@ def transformer_decoder(dim: int, depth: int, heads: int, mlp_ratio: float, drop
     return nn.TransformerDecoder(layer, depth)
 
 
-def image_text_tokens(image_encoder: nn.Module, text_encoder: nn.Module, batch: Mapping[str, torch.Tensor],
-                      image_type: torch.Tensor, text_type: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def image_text_tokens(
+    image_encoder: nn.Module,
+    text_encoder: nn.Module,
+    batch: Mapping[str, torch.Tensor],
+    image_type: torch.Tensor,
+    text_type: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The context tokens every native model starts from: conv image tokens ``[B, N_img, D]`` and instruction
     tokens ``[B, L, D]``, each plus its learned type embedding ``[D]``, and the text padding mask ``[B, L]``."""
     image = image_encoder(batch["image"]) + image_type

@@ -60,8 +60,11 @@ class MixedSampler:
         return counts
 
     def sample(self) -> TensorDict:
-        parts = [src.sample() if getattr(src, "batch_size", None) == n else src.sample(n)
-                 for src, n in zip(self.sources, self.counts) if n > 0]
+        parts = [
+            src.sample() if getattr(src, "batch_size", None) == n else src.sample(n)
+            for src, n in zip(self.sources, self.counts)
+            if n > 0
+        ]
         for flag in self.DEFAULT_TRUE:  # a flag one source carries is True for the sources without it
             if any(flag in p.keys() for p in parts):
                 for p in parts:
@@ -119,23 +122,37 @@ def lerobot_frames(root: str | Path, *, chunk_size: int, image_size: int, instru
             wp = torch.as_tensor(np.stack(cols["waypoints"]), dtype=torch.float32).reshape(T, -1, 2)
         else:
             wp = torch.zeros(T, 0, 2)
-        rows.append(TensorDict(
-            rgb=resize_images(torch.from_numpy(ep.frames), (image_size, image_size)),
-            state=state, action_chunk=chunk, action_is_pad=pad,
-            task_index=torch.full((T,), _task_index(ep.task, instructions), dtype=torch.long),
-            hv=_long_column(cols, "hv", T), h_star=_long_column(cols, "h_star", T), waypoints=wp,
-            waypoints_len=_long_column(cols, "waypoints_len", T), prompt_kind=_long_column(cols, "prompt_kind", T),
-            batch_size=[T],
-        ))
+        rows.append(
+            TensorDict(
+                rgb=resize_images(torch.from_numpy(ep.frames), (image_size, image_size)),
+                state=state,
+                action_chunk=chunk,
+                action_is_pad=pad,
+                task_index=torch.full((T,), _task_index(ep.task, instructions), dtype=torch.long),
+                hv=_long_column(cols, "hv", T),
+                h_star=_long_column(cols, "h_star", T),
+                waypoints=wp,
+                waypoints_len=_long_column(cols, "waypoints_len", T),
+                prompt_kind=_long_column(cols, "prompt_kind", T),
+                batch_size=[T],
+            )
+        )
     widths = {r["waypoints"].shape[1] for r in rows}
     if len(widths) > 1:
         raise ValueError(f"{root}: episodes disagree on the number of waypoint slots {sorted(widths)}")
     return torch.cat(rows, 0)
 
 
-def load_hv_labels(folder: str | Path, labels: str | Path, *, image_size: int, instructions: list[str],
-                   hv_values: Sequence[int], default_instruction: str | None = None,
-                   default_h_star: int | None = None) -> TensorDict:
+def load_hv_labels(
+    folder: str | Path,
+    labels: str | Path,
+    *,
+    image_size: int,
+    instructions: list[str],
+    hv_values: Sequence[int],
+    default_instruction: str | None = None,
+    default_h_star: int | None = None,
+) -> TensorDict:
     """Human-labelled real images -> h^v-only training rows (``has_waypoints = False``).
 
     ``labels`` is a CSV (header ``image,hv[,instruction][,h_star]``) or a JSONL file with those keys;
@@ -195,8 +212,9 @@ def load_hv_labels(folder: str | Path, labels: str | Path, *, image_size: int, i
     return _hv_rows(torch.stack(images), task, hv, h_star, [True] * len(images))
 
 
-def load_hv_frames(dirs: Sequence[str | Path], *, image_size: int, instructions: list[str],
-                   hv_values: Sequence[int]) -> TensorDict:
+def load_hv_frames(
+    dirs: Sequence[str | Path], *, image_size: int, instructions: list[str], hv_values: Sequence[int]
+) -> TensorDict:
     """Every observation of simulator-labelled dataset folders (e.g. ``topovla_ms.vlm_eval``'s sampled
     configurations) -> h^v-only training rows, like :func:`load_hv_labels` but labelled by the simulator.
 
@@ -226,11 +244,14 @@ def _hv_rows(rgb: torch.Tensor, task: list[int], hv: list[int], h_star: list[int
     """h^v-only rows: the waypoint call's loss is masked (``has_waypoints = False``)."""
     n = rgb.shape[0]
     return TensorDict(
-        rgb=rgb, task_index=torch.tensor(task), hv=torch.tensor(hv), h_star=torch.tensor(h_star),
-        waypoints=torch.zeros(n, 1, 2), waypoints_len=torch.zeros(n, dtype=torch.long),
-        prompt_kind=torch.zeros(n, dtype=torch.long), has_waypoints=torch.zeros(n, dtype=torch.bool),
-        hv_valid=torch.tensor(valid, dtype=torch.bool), batch_size=[n],
+        rgb=rgb,
+        task_index=torch.tensor(task),
+        hv=torch.tensor(hv),
+        h_star=torch.tensor(h_star),
+        waypoints=torch.zeros(n, 1, 2),
+        waypoints_len=torch.zeros(n, dtype=torch.long),
+        prompt_kind=torch.zeros(n, dtype=torch.long),
+        has_waypoints=torch.zeros(n, dtype=torch.bool),
+        hv_valid=torch.tensor(valid, dtype=torch.bool),
+        batch_size=[n],
     )
-
-
-

@@ -192,8 +192,13 @@ def _rng_state() -> dict[str, Any]:
     version, internal, gauss = random.getstate()
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached": float(cached)},
+        "numpy": {
+            "name": name,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached": float(cached),
+        },
         "python": {"version": version, "internal": list(internal), "gauss": gauss},
     }
     if torch.cuda.is_available():
@@ -226,7 +231,7 @@ def data_generators(data: Any) -> list[torch.Generator]:
                 found.append(g)
         for name in ("_storage", "sources"):
             child = getattr(obj, "__dict__", {}).get(name)
-            for c in (child if isinstance(child, (list, tuple)) else [child]):
+            for c in child if isinstance(child, (list, tuple)) else [child]:
                 visit(c, depth + 1)
 
     visit(data, 0)
@@ -261,8 +266,14 @@ def load_model_weights(model: nn.Module, ckpt: str | Path) -> Path:
     return path
 
 
-def save_checkpoint(path: Path, model: nn.Module, processor: Any, cfg: TrainConfig,
-                    state: Mapping[str, Any], extra_config: Mapping[str, Any] | None) -> Path:
+def save_checkpoint(
+    path: Path,
+    model: nn.Module,
+    processor: Any,
+    cfg: TrainConfig,
+    state: Mapping[str, Any],
+    extra_config: Mapping[str, Any] | None,
+) -> Path:
     """Write a complete checkpoint folder atomically (temp folder, then rename)."""
     tmp = path.with_name(path.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -270,7 +281,9 @@ def save_checkpoint(path: Path, model: nn.Module, processor: Any, cfg: TrainConf
     model.save_pretrained(tmp)
     if processor is not None:
         processor.save_pretrained(tmp)
-    (tmp / TRAIN_CONFIG_FILE).write_text(json.dumps({"train": cfg.to_dict(), **dict(extra_config or {})}, indent=1, default=str))
+    (tmp / TRAIN_CONFIG_FILE).write_text(
+        json.dumps({"train": cfg.to_dict(), **dict(extra_config or {})}, indent=1, default=str)
+    )
     torch.save(dict(state), tmp / TRAIN_STATE_FILE)
     shutil.rmtree(path, ignore_errors=True)
     tmp.rename(path)
@@ -309,7 +322,9 @@ def claim_output_dir(output_dir: str | Path, *, resume: bool, overwrite: bool) -
     if resume or not holds_run(out):
         return
     if not overwrite:
-        raise ValueError(f"{out} already holds a training run; pass --resume to continue it or --overwrite to replace it")
+        raise ValueError(
+            f"{out} already holds a training run; pass --resume to continue it or --overwrite to replace it"
+        )
     shutil.rmtree(out / "checkpoints", ignore_errors=True)
     for name in (METRICS_FILE, PLOT_FILE):
         (out / name).unlink(missing_ok=True)
@@ -528,8 +543,11 @@ def train(
     if info.world_size > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None,
-                  find_unused_parameters=cfg.ddp_find_unused_parameters)
+        net = DDP(
+            model,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=cfg.ddp_find_unused_parameters,
+        )
 
     def averaged():  # the weights inference uses: the EMA when there is one
         return ema.swapped(model) if ema is not None else _NoSwap(model)
@@ -537,10 +555,15 @@ def train(
     def checkpoint(at: int) -> Path | None:
         path = None
         if info.is_main:
-            state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": at,
-                     "rng": _rng_state(), "world_size": info.world_size,
-                     "elapsed_s": elapsed0 + time.perf_counter() - t_train,
-                     "data_rng": [g.get_state() for g in data_gens]}
+            state = {
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "step": at,
+                "rng": _rng_state(),
+                "world_size": info.world_size,
+                "elapsed_s": elapsed0 + time.perf_counter() - t_train,
+                "data_rng": [g.get_state() for g in data_gens],
+            }
             if ema is not None:
                 state["raw_model"] = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
             with averaged() as m:
@@ -588,8 +611,11 @@ def train(
             raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = (torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                     if cfg.grad_clip > 0 else torch.tensor(float("nan")))
+        grad_norm = (
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            if cfg.grad_clip > 0
+            else torch.tensor(float("nan"))
+        )
         optimizer.step()
         scheduler.step()
         step += 1
@@ -607,9 +633,14 @@ def train(
         if info.is_main and (step % cfg.log_every == 0 or step == cfg.steps):
             dt = time.perf_counter() - t_log
             n_steps = n_log // (per_rank * info.world_size)
-            row = {"step": step, **{k: v / n_steps for k, v in window.items()}, "lr": scheduler.get_last_lr()[0],
-                   "grad_norm": float(grad_norm), "samples_per_s": n_log / max(dt, 1e-9),
-                   "elapsed_s": round(elapsed0 + time.perf_counter() - t_train, 2)}
+            row = {
+                "step": step,
+                **{k: v / n_steps for k, v in window.items()},
+                "lr": scheduler.get_last_lr()[0],
+                "grad_norm": float(grad_norm),
+                "samples_per_s": n_log / max(dt, 1e-9),
+                "elapsed_s": round(elapsed0 + time.perf_counter() - t_train, 2),
+            }
             with metrics_file.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             t_log, n_log, window = time.perf_counter(), 0, {}

@@ -65,8 +65,9 @@ class BoxPickupOracle(ScriptedOracle):
         retract = self._retract_from.clone()
         retract[..., 0] = (gx - self.detour_clearance).expand(b, 2)
         retract[..., 2] = retract[..., 2].clamp(0.12, None)
-        around = torch.stack([(gx - self.detour_clearance).expand(b, 2), side * (p + self.post_clearance),
-                              centres[..., 2]], -1)
+        around = torch.stack(
+            [(gx - self.detour_clearance).expand(b, 2), side * (p + self.post_clearance), centres[..., 2]], -1
+        )
         stages = torch.stack([retract, around, pre, ins, ins, lift], 0)  # [S, B, 2, 3]
         pos = stages[index, torch.arange(b, device=dev)]
         # arms on the right side go straight to their pre-grasp during the detour subgoals
@@ -93,7 +94,9 @@ class BoxPickupOracle(ScriptedOracle):
     def speed(self, env, index):
         u = env.unwrapped
         s = torch.full((u.num_envs, 2), self.controller.cfg.max_step, device=u.device)
-        s = torch.where((index == self.subgoal_names.index("insert"))[:, None], torch.full_like(s, self.insert_speed), s)
+        s = torch.where(
+            (index == self.subgoal_names.index("insert"))[:, None], torch.full_like(s, self.insert_speed), s
+        )
         return torch.where((index == self.subgoal_names.index("lift"))[:, None], torch.full_like(s, self.lift_speed), s)
 
 
@@ -108,7 +111,7 @@ def planning_world(env, arm: int):
 def correction_candidates(env, arm: int, n: int, gen: torch.Generator) -> torch.Tensor:
     """`[n, 3]` targets in front of the gate, outside the rack post on `arm`'s side (where h^v = 0)."""
     u = env.unwrapped
-    U = lambda a, b, k: a + (b - a) * torch.rand(k, generator=gen)  # noqa: E731
+    U = lambda a, b, k: a + (b - a) * torch.rand(k, generator=gen)
     gx, p, zc = float(u.gate_x[0]), float(u.rack_half_width[0]), float(u.rack_height[0])
     sign = 1.0 if arm == 0 else -1.0
     return torch.stack([gx - U(0.06, 0.12, n), sign * (p + U(0.07, 0.12, n)), U(0.12, min(zc - 0.04, 0.3), n)], -1)
@@ -118,9 +121,17 @@ def _spec():
     from topovla_ms.tasks.spec import TaskSpec
 
     # correction_orientation stays free: a Box Pickup correction is a detour of the whole arm
-    return TaskSpec(name="box_pickup", env_id="TopoBoxPickup-v1", oracle=BoxPickupOracle, planning_world=planning_world,
-                    correction_candidates=correction_candidates, active_arm=1, perturb_std=0.05, touch_ok=(),
-                    mismatched_starts=True)
+    return TaskSpec(
+        name="box_pickup",
+        env_id="TopoBoxPickup-v1",
+        oracle=BoxPickupOracle,
+        planning_world=planning_world,
+        correction_candidates=correction_candidates,
+        active_arm=1,
+        perturb_std=0.05,
+        touch_ok=(),
+        mismatched_starts=True,
+    )
 
 
 SPEC = _spec()

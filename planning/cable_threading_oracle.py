@@ -24,8 +24,17 @@ class CableThreadingOracle(ScriptedOracle):
     (the tip link) are re-read from the simulator each step.
     """
 
-    subgoal_names = ["align", "thread", "left_pre", "left_descend", "left_close", "right_release",
-                     "right_retract", "pull", "settle"]
+    subgoal_names = [
+        "align",
+        "thread",
+        "left_pre",
+        "left_descend",
+        "left_close",
+        "right_release",
+        "right_retract",
+        "pull",
+        "settle",
+    ]
     pos_tol = 0.008
     rot_tol = 0.15
     max_subgoal_steps = 60
@@ -144,7 +153,7 @@ def correction_candidates(env, arm: int, n: int, gen: torch.Generator) -> torch.
     """`[n, 3]` TCP targets that translate the held cable so that its *tip* ends 3-7 cm past the ring
     plane, centred in the ring (the TCP itself stays in front: the tip protrudes ~0.13 m beyond the fingers)."""
     u = env.unwrapped
-    U = lambda a, b, k: a + (b - a) * torch.rand(k, generator=gen)  # noqa: E731
+    U = lambda a, b, k: a + (b - a) * torch.rand(k, generator=gen)
     tcp = u.ee_poses()[0, arm, :3].cpu()
     c = u.ring.pose.raw_pose[0, :3].cpu()
     axis = u.ring_axis()[0].cpu()
@@ -165,10 +174,18 @@ def correction_orientation(env, arm: int) -> torch.Tensor:
 def _spec():
     from topovla_ms.tasks.spec import TaskSpec
 
-    return TaskSpec(name="cable_threading", env_id="TopoCableThreading-v1", oracle=CableThreadingOracle,
-                    planning_world=planning_world, correction_candidates=correction_candidates,
-                    correction_orientation=correction_orientation, active_arm=1, perturb_std=0.03,
-                    touch_ok=("cable",), mismatched_starts=False)
+    return TaskSpec(
+        name="cable_threading",
+        env_id="TopoCableThreading-v1",
+        oracle=CableThreadingOracle,
+        planning_world=planning_world,
+        correction_candidates=correction_candidates,
+        correction_orientation=correction_orientation,
+        active_arm=1,
+        perturb_std=0.03,
+        touch_ok=("cable",),
+        mismatched_starts=False,
+    )
 
 
 SPEC = _spec()

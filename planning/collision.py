@@ -81,7 +81,13 @@ class CollisionWorld:
         self.box_h = t([p.half_size for p in box], 3)
         self.box_R = quat_to_matrix(t([p.quat for p in box], 4)) if box else torch.zeros(0, 3, 3, dtype=dtype)
         self.names = [p.name for p in sph] + [p.name for p in cap] + [p.name for p in box]
-        for name, v in [("sphere", self.sphere_c), ("capsule", self.cap_a), ("capsule", self.cap_b), ("box", self.box_c), ("box", self.box_h)]:
+        for name, v in [
+            ("sphere", self.sphere_c),
+            ("capsule", self.cap_a),
+            ("capsule", self.cap_b),
+            ("box", self.box_c),
+            ("box", self.box_h),
+        ]:
             if not torch.isfinite(v).all():
                 raise ValueError(f"{name} primitive has NaN or inf coordinates")
         if (self.sphere_r < 0).any() or (self.cap_r < 0).any() or (self.box_h < 0).any():
@@ -166,7 +172,9 @@ def _link_mesh(entries: list):
     return trimesh.util.concatenate(parts)
 
 
-def _fit_link(mesh, k: int, rng: np.random.Generator, n_surface: int = 3000, iters: int = 400) -> tuple[np.ndarray, np.ndarray]:
+def _fit_link(
+    mesh, k: int, rng: np.random.Generator, n_surface: int = 3000, iters: int = 400
+) -> tuple[np.ndarray, np.ndarray]:
     """Cover `mesh` with `k` spheres that bulge as little as possible beyond it.
 
     For a convex hull with face planes (n_f, d_f), a sphere (c, r) sticks out by at most
@@ -228,9 +236,17 @@ def _fit_link(mesh, k: int, rng: np.random.Generator, n_surface: int = 3000, ite
 # Spheres per link: enough for a ~1-2 cm bulge on the arm links while keeping the model near 80 spheres
 # (planning cost grows with spheres x obstacles, self-collision with spheres^2).
 DEFAULT_BUDGET: dict[str, int] = {
-    "panda_link0": 6, "panda_link1": 8, "panda_link2": 8, "panda_link3": 8, "panda_link4": 8,
-    "panda_link5": 10, "panda_link6": 8, "panda_link7": 6, "panda_hand": 8,
-    "panda_leftfinger": 3, "panda_rightfinger": 3,
+    "panda_link0": 6,
+    "panda_link1": 8,
+    "panda_link2": 8,
+    "panda_link3": 8,
+    "panda_link4": 8,
+    "panda_link5": 10,
+    "panda_link6": 8,
+    "panda_link7": 6,
+    "panda_hand": 8,
+    "panda_leftfinger": 3,
+    "panda_rightfinger": 3,
 }
 
 
@@ -259,16 +275,24 @@ def fit_panda_spheres(
             continue
         mesh = _link_mesh(geo[name])
         c, r = _fit_link(mesh, budget[name], np.random.default_rng(seed))
-        depth = -(c @ mesh.convex_hull.face_normals.T - (mesh.convex_hull.face_normals * mesh.convex_hull.triangles[:, 0]).sum(-1)).max(1)
+        depth = -(
+            c @ mesh.convex_hull.face_normals.T
+            - (mesh.convex_hull.face_normals * mesh.convex_hull.triangles[:, 0]).sum(-1)
+        ).max(1)
         slack = float((r - depth).max())
         r = r + safety
         links[name] = {"centers": np.round(c, 5).tolist(), "radii": np.round(r + 5e-6, 5).tolist()}
-        meta[name] = {"hull_volume_m3": float(mesh.convex_hull.volume), "num_spheres": int(len(r)), "max_bulge_m": round(slack, 4)}
+        meta[name] = {
+            "hull_volume_m3": float(mesh.convex_hull.volume),
+            "num_spheres": int(len(r)),
+            "max_bulge_m": round(slack, 4),
+        }
     result = {
         "links": links,
         "meta": {
             "urdf": "mani_skill/assets/robots/panda/" + os.path.basename(urdf_path),
-            "method": "per-link sphere budget; centers/radii minimize protrusion beyond the convex hull subject to covering all surface samples (Adam + exact cover fix-up)",
+            "method": "per-link sphere budget; centers/radii minimize protrusion beyond the convex hull "
+            "subject to covering all surface samples (Adam + exact cover fix-up)",
             "safety_m": safety,
             "seed": seed,
             "per_link": meta,
@@ -283,7 +307,9 @@ def fit_panda_spheres(
 @lru_cache(maxsize=2)
 def _load_spheres(path: str) -> dict:
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"sphere model {path} missing; regenerate with `python -m topovla_ms.planning.collision`")
+        raise FileNotFoundError(
+            f"sphere model {path} missing; regenerate with `python -m topovla_ms.planning.collision`"
+        )
     try:
         with open(path) as f:
             data = json.load(f)
@@ -327,7 +353,10 @@ class RobotSpheres:
         disabled = _srdf_disabled_pairs(urdf_path or panda_urdf_path())
         names = [LINK_NAMES[i] for i in link_idx]
         ii, jj = np.triu_indices(len(names), k=1)
-        keep = [a != b and frozenset((a, b)) not in disabled and "panda_hand_tcp" not in (a, b) for a, b in ((names[i], names[j]) for i, j in zip(ii, jj))]
+        keep = [
+            a != b and frozenset((a, b)) not in disabled and "panda_hand_tcp" not in (a, b)
+            for a, b in ((names[i], names[j]) for i, j in zip(ii, jj))
+        ]
         keep = np.asarray(keep, dtype=bool)
         self.self_pairs = torch.as_tensor(np.stack([ii[keep], jj[keep]]), dtype=torch.long)  # [2, P]
         S = len(link_idx)
@@ -352,7 +381,9 @@ class RobotSpheres:
         d = torch.cdist(flat, flat) - self._radius_sum
         return d[:, self.self_mask].amin(-1).reshape(centers.shape[:-2])
 
-    def as_obstacles(self, kin: PandaKinematics, q: torch.Tensor, prefix: str = "robot", coarse: bool = True) -> list[Primitive]:
+    def as_obstacles(
+        self, kin: PandaKinematics, q: torch.Tensor, prefix: str = "robot", coarse: bool = True
+    ) -> list[Primitive]:
         """Another arm frozen at `q [7]` as static obstacles (bimanual planning treats it as fixed).
 
         `coarse=True` gives one capsule per link enclosing that link's spheres (about 8x fewer

@@ -36,8 +36,16 @@ def gripper_commands(env) -> torch.Tensor:
     return torch.where(q < 0.03, -torch.ones_like(q), torch.ones_like(q))
 
 
-def _step_arm(env, ctrl: CartesianController, arm: int, pose: torch.Tensor, hold: torch.Tensor, grip: torch.Tensor,
-              path: list, on_step: StepCallback | None) -> tuple[dict, bool]:
+def _step_arm(
+    env,
+    ctrl: CartesianController,
+    arm: int,
+    pose: torch.Tensor,
+    hold: torch.Tensor,
+    grip: torch.Tensor,
+    path: list,
+    on_step: StepCallback | None,
+) -> tuple[dict, bool]:
     """One control step driving `arm` toward `pose [7]` while the other arm holds `hold [7]`; appends the
     arm's new TCP position to `path`. Returns (info, terminated)."""
     u = env.unwrapped
@@ -88,7 +96,9 @@ def drive_tcp(
     ctrl = CartesianController(controller)
     start = u.ee_poses()[0].clone().cpu()
     hold = start[1 - arm] if other_targets is None else torch.as_tensor(other_targets, dtype=torch.float32).reshape(7)
-    grip = gripper_commands(env)[0].cpu() if gripper is None else torch.as_tensor(gripper, dtype=torch.float32).reshape(2)
+    grip = (
+        gripper_commands(env)[0].cpu() if gripper is None else torch.as_tensor(gripper, dtype=torch.float32).reshape(2)
+    )
     k, steps, info = 0, 0, None
     path = [start[arm, :3]]
     terminated = False
@@ -139,7 +149,10 @@ def drive_both(
 
     def at_target() -> bool:
         cur = u.ee_poses()[0].cpu()
-        return bool(((cur[:, :3] - tgt[:, :3]).norm(dim=-1) <= pos_tol).all() and (quat_angle(cur[:, 3:], tgt[:, 3:]) <= rot_tol).all())
+        return bool(
+            ((cur[:, :3] - tgt[:, :3]).norm(dim=-1) <= pos_tol).all()
+            and (quat_angle(cur[:, 3:], tgt[:, 3:]) <= rot_tol).all()
+        )
 
     while steps < max_steps and not at_target():
         action = ctrl(env, tgt[None].to(u.device), grip[None].to(u.device))
@@ -186,7 +199,11 @@ def track_tcp_trajectory(
     info, steps, terminated = None, 0, False
     for t in range(poses.shape[0] + settle_steps):
         cur = u.ee_poses()[0].cpu()
-        if t >= poses.shape[0] and (cur[arm, :3] - poses[-1, :3]).norm() <= pos_tol and quat_angle(cur[arm, 3:], poses[-1, 3:]) <= rot_tol:
+        if (
+            t >= poses.shape[0]
+            and (cur[arm, :3] - poses[-1, :3]).norm() <= pos_tol
+            and quat_angle(cur[arm, 3:], poses[-1, 3:]) <= rot_tol
+        ):
             break
         info, terminated = _step_arm(env, ctrl, arm, poses[min(t, poses.shape[0] - 1)], hold, grip, path, on_step)
         steps += 1

@@ -26,8 +26,13 @@ from mani_skill.utils.geometry.rotation_conversions import (
 )
 
 __all__ = [
-    "CartesianControllerConfig", "CartesianController", "ScriptedOracle", "ORACLES", "register_oracle",
-    "make_oracle", "quat_angle",
+    "CartesianControllerConfig",
+    "CartesianController",
+    "ScriptedOracle",
+    "ORACLES",
+    "register_oracle",
+    "make_oracle",
+    "quat_angle",
 ]
 
 ORACLES: dict[str, type[ScriptedOracle]] = {}
@@ -90,8 +95,9 @@ class CartesianController:
     def __init__(self, config: CartesianControllerConfig | None = None):
         self.cfg = config or CartesianControllerConfig()
 
-    def __call__(self, env, target: torch.Tensor, gripper: torch.Tensor,
-                 max_step: torch.Tensor | None = None) -> torch.Tensor:
+    def __call__(
+        self, env, target: torch.Tensor, gripper: torch.Tensor, max_step: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``gripper [B, 2]`` in [-1 (closed), 1 (open)]; ``max_step [B, 2]`` optionally overrides the speed."""
         u = env.unwrapped
         cur = u.ee_poses()
@@ -147,8 +153,12 @@ class ScriptedOracle:
     max_subgoal_steps: int = 80
     """A subgoal not reached within this many steps is given up on (the oracle moves on)."""
 
-    def __init__(self, noise_std: float = 0.0, controller: CartesianControllerConfig | None = None,
-                 generator: torch.Generator | None = None):
+    def __init__(
+        self,
+        noise_std: float = 0.0,
+        controller: CartesianControllerConfig | None = None,
+        generator: torch.Generator | None = None,
+    ):
         if noise_std < 0:
             raise ValueError(f"noise_std must be >= 0, got {noise_std}")
         self.noise_std = float(noise_std)

@@ -104,8 +104,14 @@ class RopePullingOracle(ScriptedOracle):
         final = best == n - 1
         self.final = torch.where(mask, final, self.final)
         sign = torch.where(self.arm == 0, 1.0, -1.0)
-        inter = torch.stack([torch.full_like(sign, self.pull_to_x), 0.5 * gp[:, 1] + sign * self.pull_to_y,
-                             torch.full_like(sign, self.carry_z)], -1)
+        inter = torch.stack(
+            [
+                torch.full_like(sign, self.pull_to_x),
+                0.5 * gp[:, 1] + sign * self.pull_to_y,
+                torch.full_like(sign, self.carry_z),
+            ],
+            -1,
+        )
         goal = u.goal_pos.clone()
         goal[:, 2] = self.carry_z
         self.pull_target = torch.where(mask[:, None], torch.where(final[:, None], goal, inter), self.pull_target)
@@ -161,7 +167,9 @@ class RopePullingOracle(ScriptedOracle):
         k = {n: i for i, n in enumerate(CYCLE)}
         ee = u.ee_poses()[ar, self.arm, :3]
         err = torch.linalg.norm(ee - target[ar, self.arm, :3], dim=-1)
-        tol = torch.where(step == k["descend"], torch.full_like(err, self.descend_tol), torch.full_like(err, self.pos_tol))
+        tol = torch.where(
+            step == k["descend"], torch.full_like(err, self.descend_tol), torch.full_like(err, self.pos_tol)
+        )
         ok = err < tol
         ok = torch.where(step == k["grasp"], self._steps >= self.grasp_steps, ok)
         ok = torch.where(step == k["release"], self._steps >= self.release_steps, ok)
@@ -180,7 +188,9 @@ class RopePullingOracle(ScriptedOracle):
         # wait while the idle arm is still withdrawing over the active arm's grasp point
         ee = u.ee_poses()
         link = u.rope.link_positions()[ar, self.grasp_link]
-        blocked = (step == k["pre_grasp"]) & (torch.linalg.norm(ee[ar, 1 - self.arm, :2] - link[:, :2], dim=-1) < self.clearance)
+        blocked = (step == k["pre_grasp"]) & (
+            torch.linalg.norm(ee[ar, 1 - self.arm, :2] - link[:, :2], dim=-1) < self.clearance
+        )
         v = torch.where(blocked, torch.zeros_like(v), v)
         out = torch.full((b, 2), self.fast, device=dev)
         out[ar, self.arm] = v
@@ -210,9 +220,16 @@ def _spec():
     from topovla_ms.tasks.spec import TaskSpec
 
     # no task-informed correction targets (only the random ones), free orientation
-    return TaskSpec(name="rope_pulling", env_id="TopoRopePulling-v1", oracle=RopePullingOracle,
-                    planning_world=planning_world, active_arm=1, perturb_std=0.04, touch_ok=("rope",),
-                    mismatched_starts=False)
+    return TaskSpec(
+        name="rope_pulling",
+        env_id="TopoRopePulling-v1",
+        oracle=RopePullingOracle,
+        planning_world=planning_world,
+        active_arm=1,
+        perturb_std=0.04,
+        touch_ok=("rope",),
+        mismatched_starts=False,
+    )
 
 
 SPEC = _spec()

@@ -124,7 +124,9 @@ class JTRRTPlanner:
         return ok, clear[:, -1], end
 
     # ---------------------------------------------------------------- planning
-    def plan(self, q_start: torch.Tensor, target_pos: torch.Tensor, target_quat: torch.Tensor | None = None) -> PlanResult:
+    def plan(
+        self, q_start: torch.Tensor, target_pos: torch.Tensor, target_quat: torch.Tensor | None = None
+    ) -> PlanResult:
         """Grow the tree from `q_start [7]` until a node's TCP is within tolerance of the target.
 
         Runs with one intra-op thread (restored afterwards): the planner's tensors are small, and on a
@@ -203,10 +205,24 @@ class JTRRTPlanner:
                 # --- Jacobian-transpose extension from the workspace-closest node toward the goal
                 ranked = score[:n] + cfg.fail_penalty * fails[:n]
                 top = torch.topk(ranked, min(cfg.goal_top_k, n), largest=False).indices
-                k = int(top[torch.randint(top.shape[0], (), generator=gen)]) if float(torch.rand((), generator=gen)) < 0.5 else int(top[0])
+                k = (
+                    int(top[torch.randint(top.shape[0], (), generator=gen)])
+                    if float(torch.rand((), generator=gen)) < 0.5
+                    else int(top[0])
+                )
                 n, goal_node = self._jt_extend(
-                    nodes, parent, score, fails, n, torch.tensor([k]), p_goal[None], R_goal,
-                    p_goal, R_goal, reached, count_fails=True,
+                    nodes,
+                    parent,
+                    score,
+                    fails,
+                    n,
+                    torch.tensor([k]),
+                    p_goal[None],
+                    R_goal,
+                    p_goal,
+                    R_goal,
+                    reached,
+                    count_fails=True,
                 )
             elif r < cfg.goal_bias + cfg.workspace_bias:
                 # --- workspace exploration: JT steps toward random TCP points near start and goal,
@@ -214,7 +230,17 @@ class JTRRTPlanner:
                 pts = ws_lo + (ws_hi - ws_lo) * torch.rand(cfg.batch_size, 3, generator=gen, dtype=kin.dtype)
                 ks = torch.cdist(pts, tcp[:n]).argmin(-1)
                 n, goal_node = self._jt_extend(
-                    nodes, parent, score, fails, n, ks, pts, None, p_goal, R_goal, reached,
+                    nodes,
+                    parent,
+                    score,
+                    fails,
+                    n,
+                    ks,
+                    pts,
+                    None,
+                    p_goal,
+                    R_goal,
+                    reached,
                 )
             else:
                 # --- batched random extension, "connect"-style: up to `connect_steps` steps per sample

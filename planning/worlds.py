@@ -81,7 +81,7 @@ def box_pickup_primitives(
         hx, hy, hz = box_half_size
         q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         c, s = math.cos(yaw), math.sin(yaw)
-        to_world = lambda x, y, z: (bx + c * x - s * y, by + s * x + c * y, hz + z)  # noqa: E731
+        to_world = lambda x, y, z: (bx + c * x - s * y, by + s * x + c * y, hz + z)
         prims.append(Box((bx, by, hz), (hx, hy, hz), q, name="box"))
         d, t = bar_half_depth, bar_half
         for sign, side in ((1.0, "left"), (-1.0, "right")):
@@ -90,20 +90,30 @@ def box_pickup_primitives(
             prims += [
                 Box(to_world(0, yc, handle_top_z), (d, ylen, t), q, name=f"handle_{side}_top"),
                 Box(to_world(0, yc, handle_bottom_z), (d, ylen, t), q, name=f"handle_{side}_bottom"),
-                Box(to_world(0, sign * handle_outer_y, (handle_top_z + handle_bottom_z) / 2),
-                    (d, t, (handle_top_z - handle_bottom_z) / 2 + t), q, name=f"handle_{side}_outer"),
+                Box(
+                    to_world(0, sign * handle_outer_y, (handle_top_z + handle_bottom_z) / 2),
+                    (d, t, (handle_top_z - handle_bottom_z) / 2 + t),
+                    q,
+                    name=f"handle_{side}_outer",
+                ),
             ]
     return prims
 
 
-def ring_primitives(center, normal, radius: float, tube_radius: float, segments: int = 16, name: str = "ring") -> list[Capsule]:
+def ring_primitives(
+    center, normal, radius: float, tube_radius: float, segments: int = 16, name: str = "ring"
+) -> list[Capsule]:
     """A torus-like ring (as the cable-threading target loop) approximated by `segments` capsules."""
     c = torch.as_tensor(center, dtype=torch.float64).reshape(3)
     n = torch.as_tensor(normal, dtype=torch.float64).reshape(3)
     if n.norm() < 1e-9 or radius <= 0 or tube_radius < 0 or segments < 3:
         raise ValueError("ring needs a non-zero normal, radius > 0, tube_radius >= 0 and >= 3 segments")
     n = n / n.norm()
-    a = torch.tensor([1.0, 0, 0], dtype=torch.float64) if abs(float(n[0])) < 0.9 else torch.tensor([0, 1.0, 0], dtype=torch.float64)
+    a = (
+        torch.tensor([1.0, 0, 0], dtype=torch.float64)
+        if abs(float(n[0])) < 0.9
+        else torch.tensor([0, 1.0, 0], dtype=torch.float64)
+    )
     u = torch.linalg.cross(n, a)
     u = u / u.norm()
     v = torch.linalg.cross(n, u)
@@ -112,7 +122,9 @@ def ring_primitives(center, normal, radius: float, tube_radius: float, segments:
     return [Capsule(pts[i].tolist(), pts[i + 1].tolist(), tube_radius, f"{name}{i}") for i in range(segments)]
 
 
-def other_arm_obstacles(layout: BimanualLayout, other_index: int, q_other, spheres: RobotSpheres | None = None, coarse: bool = True) -> list[Primitive]:
+def other_arm_obstacles(
+    layout: BimanualLayout, other_index: int, q_other, spheres: RobotSpheres | None = None, coarse: bool = True
+) -> list[Primitive]:
     """The non-planning arm at `q_other [7]` as static obstacles (one capsule per link when `coarse`)."""
     kin = PandaKinematics(layout.base_pose(other_index))
     return (spheres or RobotSpheres()).as_obstacles(kin, q_other, prefix=f"arm{other_index}", coarse=coarse)
@@ -123,7 +135,9 @@ def _layout_of(env) -> BimanualLayout:
     return BimanualLayout.from_env_class(type(env.unwrapped))
 
 
-def box_pickup_world_from_env(env, env_index: int = 0, planning_agent: int = 1, include_box: bool = True) -> tuple[CollisionWorld, PandaKinematics]:
+def box_pickup_world_from_env(
+    env, env_index: int = 0, planning_agent: int = 1, include_box: bool = True
+) -> tuple[CollisionWorld, PandaKinematics]:
     """World and kinematics for planning `planning_agent`'s arm in one env of `TopoBoxPickup-v1`."""
     u = env.unwrapped
     layout = _layout_of(env)
@@ -133,14 +147,24 @@ def box_pickup_world_from_env(env, env_index: int = 0, planning_agent: int = 1, 
         yaw = 2 * math.atan2(float(bp[6]), float(bp[3]))
         box_xy_yaw = (float(bp[0]), float(bp[1]), yaw)
     prims = layout.primitives() + box_pickup_primitives(
-        float(u.gate_x[env_index]), float(u.rack_half_width[env_index]), float(u.rack_height[env_index]), box_xy_yaw,
-        post_half=u.post_half, box_half_size=tuple(u.box_half_size), handle_outer_y=u.handle_outer_y,
-        handle_bottom_z=u.handle_bottom_z, handle_top_z=u.handle_top_z, bar_half=u.bar_half, bar_half_depth=u.bar_half_depth,
+        float(u.gate_x[env_index]),
+        float(u.rack_half_width[env_index]),
+        float(u.rack_height[env_index]),
+        box_xy_yaw,
+        post_half=u.post_half,
+        box_half_size=tuple(u.box_half_size),
+        handle_outer_y=u.handle_outer_y,
+        handle_bottom_z=u.handle_bottom_z,
+        handle_top_z=u.handle_top_z,
+        bar_half=u.bar_half,
+        bar_half_depth=u.bar_half_depth,
     )
     return _finish(u, layout, env_index, planning_agent, prims)
 
 
-def scene_world_from_env(env, extra: list[Primitive], env_index: int = 0, planning_agent: int = 1) -> tuple[CollisionWorld, PandaKinematics]:
+def scene_world_from_env(
+    env, extra: list[Primitive], env_index: int = 0, planning_agent: int = 1
+) -> tuple[CollisionWorld, PandaKinematics]:
     """Generic: table, pedestals, the other arm, plus task primitives `extra` the caller extracted."""
     u = env.unwrapped
     layout = _layout_of(env)

@@ -31,7 +31,9 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     for name in args.tasks:
-        kw = dict(obs_mode="state", sim_backend="physx_cpu", num_envs=1, camera_width=args.size, camera_height=args.size)
+        kw = dict(
+            obs_mode="state", sim_backend="physx_cpu", num_envs=1, camera_width=args.size, camera_height=args.size
+        )
         env = gym.make(tasks.TASKS[name], **kw)
         cv2.imwrite(str(args.out / f"{name}_initial.png"), _frame(env, 0)[..., ::-1])
         if name == "box_pickup":

@@ -37,8 +37,14 @@ def task_spec(name: str) -> TaskSpec:
     return spec
 
 
-def make_env(task: str, *, image_size: tuple[int, int] | None = None, mismatch_prob: float | None = None,
-             flatten: bool = True, **kwargs: Any):
+def make_env(
+    task: str,
+    *,
+    image_size: tuple[int, int] | None = None,
+    mismatch_prob: float | None = None,
+    flatten: bool = True,
+    **kwargs: Any,
+):
     """``gym.make`` a task's env: ``image_size`` (H, W) sets the cameras, ``mismatch_prob`` is passed where
     the task has mismatched starts (and dropped where it has none), the rest goes to ``gym.make``
     unchanged; ``flatten`` turns a Dict action space into the flat [left(7), right(7)] one."""
@@ -68,5 +74,13 @@ def task_name_of(env) -> str:
     return name
 
 
-__all__ = ["TASKS", "TaskSpec", "task_spec", "make_env", "task_name_of", "TopoBimanualEnv", "TopoBoxPickupEnv",
-           "DomainRandomizationConfig"]
+__all__ = [
+    "TASKS",
+    "TaskSpec",
+    "task_spec",
+    "make_env",
+    "task_name_of",
+    "TopoBimanualEnv",
+    "TopoBoxPickupEnv",
+    "DomainRandomizationConfig",
+]

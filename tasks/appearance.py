@@ -71,8 +71,9 @@ def pattern(rng: np.random.Generator, size: int, kind: str) -> np.ndarray:
     return (0.5 + 0.5 * np.sin(2 * np.pi * r)).astype(np.float32)
 
 
-def textured_rgba(rng: np.random.Generator, rgba: np.ndarray, size: int, kinds: Sequence[str],
-                  contrast: tuple[float, float]) -> np.ndarray:
+def textured_rgba(
+    rng: np.random.Generator, rgba: np.ndarray, size: int, kinds: Sequence[str], contrast: tuple[float, float]
+) -> np.ndarray:
     """``[size, size, 4]`` uint8 image: ``rgba`` blended with a random second colour along a random pattern."""
     p = pattern(rng, size, kinds[int(rng.integers(len(kinds)))])
     other = rng.uniform(0, 1, 3).astype(np.float32)
@@ -120,6 +121,11 @@ def paint_group(group: MaterialGroup, env: int, rng: np.random.Generator, cfg) -
         mat.base_color = color.tolist()
         mat.roughness, mat.metallic = roughness, metallic
         if cfg.texture_prob > 0:  # materials carry textures (attach_solid_textures); base_color alone is ignored
-            image = (textured_rgba(np.random.default_rng(tex_seed), color, cfg.texture_size, cfg.texture_kinds,
-                                   cfg.texture_contrast) if textured else solid_rgba(color))
+            image = (
+                textured_rgba(
+                    np.random.default_rng(tex_seed), color, cfg.texture_size, cfg.texture_kinds, cfg.texture_contrast
+                )
+                if textured
+                else solid_rgba(color)
+            )
             mat.base_color_texture = to_texture(image)

@@ -179,11 +179,14 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         self.gate_x[env_idx] = gx
         for j, rack in enumerate(self.racks):
             chosen = (k == j)[:, None]
-            p = torch.where(chosen, torch.stack([gx, torch.zeros_like(gx), torch.zeros_like(gx)], -1),
-                            torch.tensor([0.0, 0.0, -5.0 - j], device=dev).expand(b, 3))
+            p = torch.where(
+                chosen,
+                torch.stack([gx, torch.zeros_like(gx), torch.zeros_like(gx)], -1),
+                torch.tensor([0.0, 0.0, -5.0 - j], device=dev).expand(b, 3),
+            )
             rack.set_pose(Pose.create_from_pq(p, torch.tensor([1.0, 0, 0, 0], device=dev).expand(b, 4)))
 
-        u = lambda lo_hi: lo_hi[0] + torch.rand(b, device=dev) * (lo_hi[1] - lo_hi[0])  # noqa: E731
+        u = lambda lo_hi: lo_hi[0] + torch.rand(b, device=dev) * (lo_hi[1] - lo_hi[0])
         bx = gx + u(self.box_gap_range)
         by = u(self.box_y_range)
         yaw = u(self.box_yaw_range)
@@ -206,13 +209,18 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         if not 0.0 <= prob <= 1.0:
             raise ValueError(f"options['mismatch_prob'] must be in [0, 1], got {prob}")
         if forced is not None:
-            flat = forced.reshape(-1).tolist() if hasattr(forced, "reshape") else (
-                list(forced) if isinstance(forced, (list, tuple)) else [forced])
+            flat = (
+                forced.reshape(-1).tolist()
+                if hasattr(forced, "reshape")
+                else (list(forced) if isinstance(forced, (list, tuple)) else [forced])
+            )
             if not all(isinstance(x, (bool, np.bool_)) for x in flat):
                 raise ValueError(f"options['mismatch'] must be a bool or a list of bools, got {forced!r}")
             mism = torch.as_tensor(forced, dtype=torch.bool, device=dev).reshape(-1)
             if mism.numel() not in (1, b):
-                raise ValueError(f"options['mismatch'] must be one bool or {b} bools (one per reset env), got {mism.numel()}")
+                raise ValueError(
+                    f"options['mismatch'] must be one bool or {b} bools (one per reset env), got {mism.numel()}"
+                )
             mism = mism.expand(b).clone()
         else:
             mism = torch.rand(b, device=dev) < prob
@@ -221,8 +229,14 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
             # Right TCP through the gate: between the posts, below the crossbar, past the gate plane,
             # the hand turned toward the reach direction (a +x gripper cannot reach there).
             p_, zc = specs[k, 0], specs[k, 1]
-            tgt = torch.stack([gx + u((0.05, 0.09)), -(p_ - 0.06) + torch.rand(b, device=dev) * (p_ - 0.05),
-                               0.12 + torch.rand(b, device=dev) * (zc - 0.13 - 0.12)], -1)
+            tgt = torch.stack(
+                [
+                    gx + u((0.05, 0.09)),
+                    -(p_ - 0.06) + torch.rand(b, device=dev) * (p_ - 0.05),
+                    0.12 + torch.rand(b, device=dev) * (zc - 0.13 - 0.12),
+                ],
+                -1,
+            )
             base = self.right_agent.robot.pose.p[env_idx]
             yaw = torch.atan2(tgt[:, 1] - base[:, 1], tgt[:, 0] - base[:, 0])
             rot = forward_gripper_rot(b, dev, yaw, self.approach_pitch, right_arm=True)
@@ -260,11 +274,14 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
             return m[:, :3, 3], m[:, :3, :3]
         pose = self.box.pose
         w, x, y, z = pose.q.unbind(-1)
-        rot = torch.stack([
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ], -2)
+        rot = torch.stack(
+            [
+                torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            ],
+            -2,
+        )
         return pose.p, rot
 
     def _local_points(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -273,8 +290,10 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
             hy, yo = self.box_half_size[1], self.handle_outer_y - self.bar_half
             yc, zc = (hy + yo) / 2, (self.handle_bottom_z + self.handle_top_z) / 2
             g = self.handle_grasp_y
-            self._local_cache = (torch.tensor([[0.0, yc, zc], [0.0, -yc, zc]], device=self.device),
-                                 torch.tensor([[0.0, g, zc], [0.0, -g, zc]], device=self.device))
+            self._local_cache = (
+                torch.tensor([[0.0, yc, zc], [0.0, -yc, zc]], device=self.device),
+                torch.tensor([[0.0, g, zc], [0.0, -g, zc]], device=self.device),
+            )
         return self._local_cache
 
     def _box_points(self, local: torch.Tensor) -> torch.Tensor:
@@ -282,7 +301,8 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         return local.to(p) @ rot.transpose(1, 2) + p[:, None]
 
     def handle_frames(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """World positions ``[B, 2, 3]`` of the (left, right) handle opening centres and the box quaternion ``[B, 4]``."""
+        """World positions ``[B, 2, 3]`` of the (left, right) handle opening centres, and the box quaternion
+        ``[B, 4]``."""
         return self._box_points(self._local_points()[0]), self.box.pose.q
 
     def grasp_points(self) -> torch.Tensor:
@@ -290,7 +310,8 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         return self._box_points(self._local_points()[1])
 
     def tcp_in_handle_frame(self) -> torch.Tensor:
-        """TCP positions ``[B, 2, 3]`` in each handle's frame (origin at the opening centre, box axes, y mirrored for right)."""
+        """TCP positions ``[B, 2, 3]`` in each handle's frame (origin at the opening centre, box axes, y mirrored
+        for right)."""
         p, rot = self._box_frame()
         centres = self._local_points()[0] @ rot.transpose(1, 2) + p[:, None]
         rel = (self.ee_poses()[..., :3] - centres) @ rot  # world -> box axes
@@ -304,15 +325,28 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         half_open_y = (yo - hy) / 2
         half_open_z = (self.handle_top_z - self.handle_bottom_z) / 2 - self.bar_half
         lo, hi = self.grasp_depth_range
-        return ((rel[..., 0] > lo) & (rel[..., 0] < hi)
-                & ((rel[..., 1]).abs() < half_open_y) & (rel[..., 2].abs() < half_open_z + 0.005))
+        return (
+            (rel[..., 0] > lo)
+            & (rel[..., 0] < hi)
+            & ((rel[..., 1]).abs() < half_open_y)
+            & (rel[..., 2].abs() < half_open_z + 0.005)
+        )
 
     def gripper_closed(self) -> torch.Tensor:
         """``[B, 2]`` bool: mean finger joint below ``gripper_closed_qpos``."""
-        return torch.stack([a.robot.get_qpos()[:, 7:9].mean(-1) < self.gripper_closed_qpos for a in self.agent.agents], -1)
+        return torch.stack(
+            [a.robot.get_qpos()[:, 7:9].mean(-1) < self.gripper_closed_qpos for a in self.agent.agents], -1
+        )
 
     # rack loop corner k = (x, sy_k * p, sz_k * zc) + (0, 0, oz_k): post, crossbar, post, through the table
-    _RACK_SIGNS = ((1.0, -1.0, 0.0), (1.0, -1.0, 1.0), (1.0, 1.0, 1.0), (1.0, 1.0, 0.0), (1.0, 1.0, 0.0), (1.0, -1.0, 0.0))
+    _RACK_SIGNS = (
+        (1.0, -1.0, 0.0),
+        (1.0, -1.0, 1.0),
+        (1.0, 1.0, 1.0),
+        (1.0, 1.0, 0.0),
+        (1.0, 1.0, 0.0),
+        (1.0, -1.0, 0.0),
+    )
     _RACK_OFFSETS = ((0.0, 0.0, 0.0),) * 4 + ((0.0, 0.0, -0.1),) * 2
 
     def rack_loop(self) -> torch.Tensor:
@@ -329,7 +363,9 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
             centres = self._local_points()[0]
             box_path = torch.stack([centres[0], torch.zeros_like(centres[0]), centres[1]])
             cache = self._loop_const_cache = (
-                box_path, torch.tensor(self._RACK_SIGNS, device=self.device), torch.tensor(self._RACK_OFFSETS, device=self.device),
+                box_path,
+                torch.tensor(self._RACK_SIGNS, device=self.device),
+                torch.tensor(self._RACK_OFFSETS, device=self.device),
             )
         return cache
 
@@ -353,8 +389,12 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         is_lifted = lifted_by >= self.lift_height
         hv_ok = (hv.hv == self.h_star) & hv.valid
         return dict(
-            success=is_lifted & held.all(-1) & hv_ok, is_lifted=is_lifted, lifted_by=lifted_by,
-            in_handle=in_handle, grasp_held=held, mismatched=self.mismatched.clone(),
+            success=is_lifted & held.all(-1) & hv_ok,
+            is_lifted=is_lifted,
+            lifted_by=lifted_by,
+            in_handle=in_handle,
+            grasp_held=held,
+            mismatched=self.mismatched.clone(),
         )
 
     def compute_dense_reward(self, obs, action, info):
@@ -375,13 +415,17 @@ class TopoBoxPickupEnv(TopoBimanualEnv):
         obs = super()._get_obs_extra(info)
         if "state" in self.obs_mode:
             centres, _ = self.handle_frames()
-            obs.update(box_pose=self.box.pose.raw_pose, handle_centres=centres.flatten(1),
-                       rack=torch.stack([self.gate_x, self.rack_half_width, self.rack_height], -1))
+            obs.update(
+                box_pose=self.box.pose.raw_pose,
+                handle_centres=centres.flatten(1),
+                rack=torch.stack([self.gate_x, self.rack_half_width, self.rack_height], -1),
+            )
         return obs
 
     def handle_target_rotation(self) -> torch.Tensor:
         """TCP rotations ``[B, 2, 3, 3]`` (left, right) facing the handle openings, turned by the box yaw."""
         q = self.box.pose.q
         yaw = 2 * torch.atan2(q[:, 3], q[:, 0])
-        return torch.stack([forward_gripper_rot(len(q), self.device, yaw, self.approach_pitch, right_arm=r)
-                            for r in (False, True)], 1)
+        return torch.stack(
+            [forward_gripper_rot(len(q), self.device, yaw, self.approach_pitch, right_arm=r) for r in (False, True)], 1
+        )

@@ -72,12 +72,20 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
 
     h_star = 1
     task_name = "cable_threading"
-    instruction = "thread the cable tip through the ring, hand it over to the left gripper and bring it to the purple goal"
+    instruction = (
+        "thread the cable tip through the ring, hand it over to the left gripper and bring it to the purple goal"
+    )
 
     table_half_size = (0.65, 1.0, 0.025)  # longer in y: the cable's clamp lies far on the right
     cable_config = RopeConfig(
-        num_links=36, link_length=0.03, radius=0.009, joint_limit=1.2, joint_damping=0.03,
-        joint_stiffness=0.02, color=(0.1, 0.1, 0.12, 1.0), tip_color=(0.85, 0.75, 0.1, 1.0),
+        num_links=36,
+        link_length=0.03,
+        radius=0.009,
+        joint_limit=1.2,
+        joint_damping=0.03,
+        joint_stiffness=0.02,
+        color=(0.1, 0.1, 0.12, 1.0),
+        tip_color=(0.85, 0.75, 0.1, 1.0),
     )
     table_links = 20  # links 0..19 lie on the table in a U (the slack); joint 19 (a y joint) lifts the cable
     rise_links = 10  # links 20..29 rise straight; joint 29 (a y joint) levels it at the grasp height
@@ -110,10 +118,15 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
 
     def __init__(self, *args, reconfiguration_freq: int | None = None, **kwargs):
         c = self.cable_config
-        if not (self.table_links % 2 == 0 and self.rise_links % 2 == 0
-                and self.table_links + self.rise_links < self.grasp_link < c.num_links - 1):
-            raise ValueError("cable layout: table_links and rise_links must be even (their last joints bend about y) "
-                             "and the grasp link must lie on the level part, before the tip")
+        if not (
+            self.table_links % 2 == 0
+            and self.rise_links % 2 == 0
+            and self.table_links + self.rise_links < self.grasp_link < c.num_links - 1
+        ):
+            raise ValueError(
+                "cable layout: table_links and rise_links must be even (their last joints bend about y) "
+                "and the grasp link must lie on the level part, before the tip"
+            )
         if reconfiguration_freq is None and kwargs.get("num_envs", 1) == 1:
             # A fresh PhysX scene every episode. PhysX keeps solver and contact-cache state across a reset
             # (persistent contact manifolds, friction anchors, constraint state) that no SAPIEN call clears
@@ -136,11 +149,15 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
         self.register_dr_materials(rope_materials(self.cable))
         for j in range(self.grasp_link, c.num_joints):
             self.cable.articulation.active_joints[j].set_drive_properties(self.tip_stiffness, c.joint_damping)
-        self.ring = build_ring(self.scene, self.ring_config, "ring", sapien.Pose(p=[0.46, 0.0, self.ring_config.center_height]))
+        self.ring = build_ring(
+            self.scene, self.ring_config, "ring", sapien.Pose(p=[0.46, 0.0, self.ring_config.center_height])
+        )
         self.register_dr_actor(self.ring, self.ring_config.color)
         b = self.scene.create_actor_builder()
-        b.add_box_visual(half_size=list(self.anchor_half_size),
-                         material=sapien.render.RenderMaterial(base_color=list(self.anchor_rgba)))
+        b.add_box_visual(
+            half_size=list(self.anchor_half_size),
+            material=sapien.render.RenderMaterial(base_color=list(self.anchor_rgba)),
+        )
         b.initial_pose = sapien.Pose(p=[0.45, -0.7, self.anchor_half_size[2]])
         self.anchor_block = b.build_kinematic(name="cable_clamp")
         g = self.scene.create_actor_builder()
@@ -172,7 +189,9 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
         u = lambda r: r[0] + torch.rand(b, device=dev) * (r[1] - r[0])
         # ring: axis = local +y turned by yaw about z
         ryaw = u(self.ring_yaw_range)
-        centre = torch.stack([u(self.ring_x_range), u(self.ring_y_range), torch.full((b,), rc.center_height, device=dev)], -1)
+        centre = torch.stack(
+            [u(self.ring_x_range), u(self.ring_y_range), torch.full((b,), rc.center_height, device=dev)], -1
+        )
         rq = torch.stack([torch.cos(ryaw / 2), torch.zeros_like(ryaw), torch.zeros_like(ryaw), torch.sin(ryaw / 2)], -1)
         # setters take one row per env being reset (ManiSkill masks the rest on the GPU)
         self.ring.set_pose(Pose.create_from_pq(centre, rq))
@@ -262,7 +281,9 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
         near_tip = poses[:, -3:, :3]  # the last three links count as "the tip"
         ee = self.ee_poses()[..., :3]
         d = torch.linalg.norm(ee[:, :, None] - near_tip[:, None], dim=-1).min(-1).values  # [B, 2]
-        closed = torch.stack([a.robot.get_qpos()[:, 7:9].mean(-1) < self.gripper_closed_qpos for a in self.agent.agents], -1)
+        closed = torch.stack(
+            [a.robot.get_qpos()[:, 7:9].mean(-1) < self.gripper_closed_qpos for a in self.agent.agents], -1
+        )
         return (d < self.held_distance) & closed
 
     def _evaluate_task(self, hv):
@@ -273,12 +294,20 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
         held = self.tip_held(poses)
         threaded = (hv.hv == self.h_star) & hv.valid
         in_goal = d < self.goal_radius
-        return dict(success=threaded & in_goal & held.any(-1) & finite, threaded=threaded, tip_in_goal=in_goal,
-                    tip_to_goal=d, tip_held=held, cable_finite=finite)
+        return dict(
+            success=threaded & in_goal & held.any(-1) & finite,
+            threaded=threaded,
+            tip_in_goal=in_goal,
+            tip_to_goal=d,
+            tip_held=held,
+            cable_finite=finite,
+        )
 
     def compute_dense_reward(self, obs, action, info):
         """0..3: tip towards the goal (x2 once threaded) + holding the tip; success = 3."""
-        r = (1 - torch.tanh(4 * info["tip_to_goal"])) * (1 + info["threaded"].float()) + 0.5 * info["tip_held"].any(-1).float()
+        r = (1 - torch.tanh(4 * info["tip_to_goal"])) * (1 + info["threaded"].float()) + 0.5 * info["tip_held"].any(
+            -1
+        ).float()
         return torch.where(info["success"], torch.full_like(r, 3.0), r)
 
     def compute_normalized_dense_reward(self, obs, action, info):
@@ -287,6 +316,9 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
     def _get_obs_extra(self, info: dict):
         obs = super()._get_obs_extra(info)
         if "state" in self.obs_mode:
-            obs.update(cable_centreline=self.cable.centreline().flatten(1), ring_pose=self.ring.pose.raw_pose,
-                       goal_pos=self.goal_pos)
+            obs.update(
+                cable_centreline=self.cable.centreline().flatten(1),
+                ring_pose=self.ring.pose.raw_pose,
+                goal_pos=self.goal_pos,
+            )
         return obs

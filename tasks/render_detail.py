@@ -27,8 +27,15 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "RENDER_DETAILS", "LOW_POLY_DIR", "LOW_POLY_RATIOS", "LOW_POLY_TOLERANCE", "resolve_render_detail", "panda_agent_cls",
-    "build_low_poly_panda", "low_poly_urdf", "ground_width",
+    "RENDER_DETAILS",
+    "LOW_POLY_DIR",
+    "LOW_POLY_RATIOS",
+    "LOW_POLY_TOLERANCE",
+    "resolve_render_detail",
+    "panda_agent_cls",
+    "build_low_poly_panda",
+    "low_poly_urdf",
+    "ground_width",
 ]
 
 RENDER_DETAILS = ("auto", "full", "low")
@@ -78,16 +85,24 @@ def _deviation(a, b, n: int = 60000) -> tuple[float, float]:
     import trimesh
     from scipy.spatial import cKDTree
 
-    d = np.concatenate([
-        cKDTree(trimesh.sample.sample_surface(y, n, seed=1)[0]).query(trimesh.sample.sample_surface(x, 4000, seed=0)[0])[0]
-        for x, y in ((a, b), (b, a))
-    ])
+    d = np.concatenate(
+        [
+            cKDTree(trimesh.sample.sample_surface(y, n, seed=1)[0]).query(
+                trimesh.sample.sample_surface(x, 4000, seed=0)[0]
+            )[0]
+            for x, y in ((a, b), (b, a))
+        ]
+    )
     return float(np.quantile(d, 0.99)), float(d.max())
 
 
-def build_low_poly_panda(out_dir: str | os.PathLike | None = None, ratios: tuple[float, ...] = LOW_POLY_RATIOS,
-                         tolerance: tuple[float, float] = LOW_POLY_TOLERANCE, min_faces: int = LOW_POLY_MIN_FACES,
-                         files: tuple[str, ...] | None = None) -> dict[str, tuple[int, int]]:
+def build_low_poly_panda(
+    out_dir: str | os.PathLike | None = None,
+    ratios: tuple[float, ...] = LOW_POLY_RATIOS,
+    tolerance: tuple[float, float] = LOW_POLY_TOLERANCE,
+    min_faces: int = LOW_POLY_MIN_FACES,
+    files: tuple[str, ...] | None = None,
+) -> dict[str, tuple[int, int]]:
     """Decimate ManiSkill's Panda visual meshes (``franka_description/meshes/visual/*.glb``) into ``out_dir``.
 
     Per glTF primitive (one material each): weld the vertices by position first (the files store an
@@ -124,8 +139,10 @@ def build_low_poly_panda(out_dir: str | os.PathLike | None = None, ratios: tuple
                     break
                 for agg in LOW_POLY_AGGRESSIVENESS:
                     v, f = fast_simplification.simplify(
-                        np.asarray(full.vertices, dtype=np.float64), np.asarray(full.faces, dtype=np.int64),
-                        target_reduction=1.0 - target / len(full.faces), agg=agg,
+                        np.asarray(full.vertices, dtype=np.float64),
+                        np.asarray(full.faces, dtype=np.int64),
+                        target_reduction=1.0 - target / len(full.faces),
+                        agg=agg,
                     )
                     mesh = trimesh.Trimesh(v, f, process=True)
                     q99, dmax = _deviation(full, mesh)

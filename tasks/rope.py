@@ -182,7 +182,6 @@ class Rope:
             art.set_root_linear_velocity(zeros)
             art.set_root_angular_velocity(zeros)
 
-
     def set_rest_shape(self, qpos: torch.Tensor) -> None:
         """Drive targets ``[b, num_joints]`` the joint stiffness pulls towards (a cable's memory of its shape)."""
         art = self.articulation
@@ -285,9 +284,15 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
     m = torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     )
@@ -325,7 +330,10 @@ def planar_qpos(bends: torch.Tensor, config: RopeConfig) -> torch.Tensor:
 
 
 def smooth_random_bends(
-    n: int, config: RopeConfig, max_total_turn: float, generator: torch.Generator | None = None,
+    n: int,
+    config: RopeConfig,
+    max_total_turn: float,
+    generator: torch.Generator | None = None,
     device=None,
 ) -> torch.Tensor:
     """Random smooth in-plane bends ``[n, J_z]`` whose summed absolute turn is at most ``max_total_turn`` rad.
@@ -352,7 +360,8 @@ def rope_sim_config() -> SimConfig:
     """Sim settings of a task with a held rope: 200 Hz (a 24-28 link chain held through lift and drag is
     stable there, not at 100 Hz; see the module docstring) and GPU contact buffers sized for long chains."""
     return SimConfig(
-        sim_freq=200, control_freq=20,
+        sim_freq=200,
+        control_freq=20,
         gpu_memory_config=GPUMemoryConfig(
             found_lost_pairs_capacity=2**25, max_rigid_patch_count=2**19, max_rigid_contact_count=2**21
         ),

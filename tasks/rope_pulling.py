@@ -44,8 +44,14 @@ def top_down_rot(heading: torch.Tensor, forward: torch.Tensor | None = None) -> 
     return torch.stack([x, y, z], dim=-1)
 
 
-def set_arm_top_down(env: TopoBimanualEnv, agent_index: int, env_idx: torch.Tensor, pos: torch.Tensor,
-                     rot: torch.Tensor, exact: bool = False) -> torch.Tensor:
+def set_arm_top_down(
+    env: TopoBimanualEnv,
+    agent_index: int,
+    env_idx: torch.Tensor,
+    pos: torch.Tensor,
+    rot: torch.Tensor,
+    exact: bool = False,
+) -> torch.Tensor:
     """Place an arm's TCP at ``pos [b, 3]`` with rotation ``rot [b, 3, 3]`` (world) through the base IK.
 
     The base class adds ``robot_init_qpos_noise`` to the IK solution (robot-configuration randomization);
@@ -64,8 +70,9 @@ def set_arm_top_down(env: TopoBimanualEnv, agent_index: int, env_idx: torch.Tens
 
 def far_obstacle_loop(batch: int, device, depth: float = -5.0) -> torch.Tensor:
     """A small square ``[B, 4, 3]`` far below the floor: a loop nothing in the scene can link with."""
-    sq = torch.tensor([[-0.05, -0.05, depth], [0.05, -0.05, depth], [0.05, 0.05, depth], [-0.05, 0.05, depth]],
-                      device=device)
+    sq = torch.tensor(
+        [[-0.05, -0.05, depth], [0.05, -0.05, depth], [0.05, 0.05, depth], [-0.05, 0.05, depth]], device=device
+    )
     return sq[None].expand(batch, 4, 3)
 
 
@@ -122,8 +129,9 @@ class TopoRopePullingEnv(TopoBimanualEnv):
         b = self.scene.create_actor_builder()
         mat = sapien.render.RenderMaterial(base_color=list(self.goal_rgba))
         # SAPIEN cylinders run along x; rotate the axis to z for a flat disc.
-        b.add_cylinder_visual(sapien.Pose(q=[np.sqrt(0.5), 0, np.sqrt(0.5), 0]), radius=self.goal_radius,
-                              half_length=0.001, material=mat)
+        b.add_cylinder_visual(
+            sapien.Pose(q=[np.sqrt(0.5), 0, np.sqrt(0.5), 0]), radius=self.goal_radius, half_length=0.001, material=mat
+        )
         b.initial_pose = sapien.Pose(p=[0.27, 0, 0.001])
         self.goal_site = b.build_kinematic(name="goal_region")
         self.register_dr_actor(self.goal_site, self.goal_rgba)
@@ -147,8 +155,9 @@ class TopoRopePullingEnv(TopoBimanualEnv):
         self.goal_site.set_pose(Pose.create_from_pq(goal))
 
         for a, sign in enumerate((1.0, -1.0)):
-            tgt = torch.stack([u(self.tcp_x_range), sign * (self.robot_base_y + u(self.tcp_y_offset)),
-                               u(self.tcp_z_range)], -1)
+            tgt = torch.stack(
+                [u(self.tcp_x_range), sign * (self.robot_base_y + u(self.tcp_y_offset)), u(self.tcp_z_range)], -1
+            )
             heading = torch.zeros((b, 3), device=dev)
             heading[:, 1] = 1.0  # fingers close along x at the start: the ready pose's wrist yaw
             set_arm_top_down(self, a, env_idx, tgt, top_down_rot(heading))
@@ -209,7 +218,9 @@ def rope_materials(rope: Rope) -> list[list]:
     for e in range(n):
         mats = []
         for link in links:
-            comp = link._objs[e if len(link._objs) > 1 else 0].entity.find_component_by_type(sapien.render.RenderBodyComponent)
+            comp = link._objs[e if len(link._objs) > 1 else 0].entity.find_component_by_type(
+                sapien.render.RenderBodyComponent
+            )
             mats += [] if comp is None else [s.material for s in comp.render_shapes]
         per_env.append(mats)
     return per_env

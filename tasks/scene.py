@@ -37,18 +37,31 @@ from .appearance import TEXTURE_KINDS, MaterialGroup, attach_solid_textures, pai
 from .render_detail import RENDER_DETAILS, ground_width, panda_agent_cls, resolve_render_detail
 
 __all__ = [
-    "DomainRandomizationConfig", "PandaIK", "TopoBimanualEnv", "ARM_CHAIN_LINKS", "look_at_pose", "forward_gripper_rot",
+    "DomainRandomizationConfig",
+    "PandaIK",
+    "TopoBimanualEnv",
+    "ARM_CHAIN_LINKS",
+    "look_at_pose",
+    "forward_gripper_rot",
 ]
 
 # Link origins that trace each Panda's kinematic chain from its base to the TCP. Coincident origins
 # (link1/link2, link5/link6) are listed once so the polyline has no zero-length segments.
 ARM_CHAIN_LINKS: tuple[str, ...] = (
-    "panda_link0", "panda_link1", "panda_link3", "panda_link4", "panda_link5",
-    "panda_link7", "panda_hand", "panda_hand_tcp",
+    "panda_link0",
+    "panda_link1",
+    "panda_link3",
+    "panda_link4",
+    "panda_link5",
+    "panda_link7",
+    "panda_hand",
+    "panda_hand_tcp",
 )
 
 # ManiSkill's Panda rest pose (gripper pointing down), the default start of every task.
-PANDA_REST_QPOS = np.array([0.0, np.pi / 8, 0, -np.pi * 5 / 8, 0, np.pi * 3 / 4, np.pi / 4, 0.04, 0.04], dtype=np.float32)
+PANDA_REST_QPOS = np.array(
+    [0.0, np.pi / 8, 0, -np.pi * 5 / 8, 0, np.pi * 3 / 4, np.pi / 4, 0.04, 0.04], dtype=np.float32
+)
 # IK seed for a gripper pointing forward (+x) with the fingers opening vertically; joint 1 is turned
 # toward the target per solve. Found by a grid search: the planar family with joint 6 below its limit.
 PANDA_FORWARD_SEED = np.array([0.0, -0.2, 0.0, -2.225, 0.0, 3.596, 2.356], dtype=np.float32)
@@ -176,8 +189,14 @@ class PandaIK:
         return self.chain.forward_kinematics(q).get_matrix()
 
     def solve(
-        self, target_pos: torch.Tensor, target_rot: torch.Tensor, q0: torch.Tensor,
-        iterations: int = 60, damping: float = 0.05, rot_weight: float = 0.5, posture_gain: float = 0.1,
+        self,
+        target_pos: torch.Tensor,
+        target_rot: torch.Tensor,
+        q0: torch.Tensor,
+        iterations: int = 60,
+        damping: float = 0.05,
+        rot_weight: float = 0.5,
+        posture_gain: float = 0.1,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Solve for ``q [B, 7]`` reaching ``target_pos [B, 3]``/``target_rot [B, 3, 3]`` (base frame).
 
@@ -249,9 +268,16 @@ class TopoBimanualEnv(BaseEnv):
     table_rgba = (0.82, 0.74, 0.62, 1.0)
 
     def __init__(
-        self, *args, robot_uids=("panda", "panda"), control_mode: str | None = "pd_ee_delta_pose",
-        robot_init_qpos_noise: float = 0.02, camera_width: int = 224, camera_height: int = 224,
-        domain_randomization: bool | DomainRandomizationConfig = False, render_detail: str = "auto", **kwargs,
+        self,
+        *args,
+        robot_uids=("panda", "panda"),
+        control_mode: str | None = "pd_ee_delta_pose",
+        robot_init_qpos_noise: float = 0.02,
+        camera_width: int = 224,
+        camera_height: int = 224,
+        domain_randomization: bool | DomainRandomizationConfig = False,
+        render_detail: str = "auto",
+        **kwargs,
     ):
         """``render_detail``: the arms' visual meshes, ``"full"`` (ManiSkill's), ``"low"`` (decimated, ~13x
         fewer triangles: the CPU render path, tasks/render_detail.py) or ``"auto"`` (low on the
@@ -283,7 +309,8 @@ class TopoBimanualEnv(BaseEnv):
     def _default_sim_config(self):
         """100 Hz physics / 20 Hz control; rope tasks override with 200 Hz (30-link chains go NaN at 100)."""
         return SimConfig(
-            sim_freq=100, control_freq=20,
+            sim_freq=100,
+            control_freq=20,
             gpu_memory_config=GPUMemoryConfig(
                 found_lost_pairs_capacity=2**25, max_rigid_patch_count=2**19, max_rigid_contact_count=2**21
             ),
@@ -294,8 +321,14 @@ class TopoBimanualEnv(BaseEnv):
         # Mounted on a kinematic actor so DR can move the camera per env without rebuilding sensors.
         return [
             CameraConfig(
-                "scene_camera", pose=sapien.Pose(), width=self.camera_width, height=self.camera_height,
-                fov=self.scene_camera_fov, near=0.01, far=10.0, mount=self.camera_mount,
+                "scene_camera",
+                pose=sapien.Pose(),
+                width=self.camera_width,
+                height=self.camera_height,
+                fov=self.scene_camera_fov,
+                near=0.01,
+                far=10.0,
+                mount=self.camera_mount,
             )
         ]
 
@@ -332,7 +365,9 @@ class TopoBimanualEnv(BaseEnv):
             b.set_scene_idxs([i])
             tables.append(b.build_static(name=f"table_{i}"))
         self.table = Actor.merge(tables, name="table")
-        self._dr_groups.append(MaterialGroup.of([_materials_of(t) for t in self.table._objs], free_color=self.dr.table_colors))
+        self._dr_groups.append(
+            MaterialGroup.of([_materials_of(t) for t in self.table._objs], free_color=self.dr.table_colors)
+        )
         self.ground = build_ground(
             self.scene, floor_width=ground_width(self.render_detail), altitude=-self.table_height
         )
@@ -342,7 +377,9 @@ class TopoBimanualEnv(BaseEnv):
             for p in self.robot_base_positions():
                 pose = sapien.Pose([p[0], p[1], self.robot_base_z - h])
                 pb.add_box_collision(pose, half_size=[0.1, 0.1, h])
-                pb.add_box_visual(pose, half_size=[0.1, 0.1, h], material=sapien.render.RenderMaterial(base_color=[0.3, 0.3, 0.32, 1]))
+                pb.add_box_visual(
+                    pose, half_size=[0.1, 0.1, h], material=sapien.render.RenderMaterial(base_color=[0.3, 0.3, 0.32, 1])
+                )
             pb.initial_pose = sapien.Pose()
             self.pedestals = pb.build_static(name="pedestals")
         mb = self.scene.create_actor_builder()
@@ -423,9 +460,15 @@ class TopoBimanualEnv(BaseEnv):
             # Appearance last, with its own generator: DR on/off must not change the physics draw.
             self._randomize_visuals(env_idx)
 
-    def _set_arm_tcp(self, agent_index: int, env_idx: torch.Tensor, pos_world: torch.Tensor,
-                     rot_world: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-                     qpos_noise: float | None = None) -> torch.Tensor:
+    def _set_arm_tcp(
+        self,
+        agent_index: int,
+        env_idx: torch.Tensor,
+        pos_world: torch.Tensor,
+        rot_world: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+        qpos_noise: float | None = None,
+    ) -> torch.Tensor:
         """Place an arm so its TCP is at ``pos_world [b, 3]`` (gripper forward by default) via IK.
 
         The IK starts from the rest pose for top-down grasps, else from :data:`PANDA_FORWARD_SEED` turned
@@ -444,7 +487,8 @@ class TopoBimanualEnv(BaseEnv):
         # Seed from the family matching the requested approach: pointing down -> rest pose, else forward.
         down = rot_world[:, 2, 2] < -0.5
         seed = torch.where(
-            down[:, None], torch.as_tensor(PANDA_REST_QPOS[:7], device=self.device),
+            down[:, None],
+            torch.as_tensor(PANDA_REST_QPOS[:7], device=self.device),
             torch.as_tensor(PANDA_FORWARD_SEED, device=self.device),
         ).clone()
         seed[:, 0] = torch.where(down, seed[:, 0], torch.atan2(rel[:, 1], rel[:, 0]))
@@ -464,8 +508,12 @@ class TopoBimanualEnv(BaseEnv):
 
     # ------------------------------------------------------------------ DR
     def _randomize_visuals(self, env_idx: torch.Tensor) -> None:
-        eye0 = torch.tensor(self.scene_camera_eye, dtype=torch.float32, device=self.device)[None].repeat(len(env_idx), 1)
-        tgt0 = torch.tensor(self.scene_camera_target, dtype=torch.float32, device=self.device)[None].repeat(len(env_idx), 1)
+        eye0 = torch.tensor(self.scene_camera_eye, dtype=torch.float32, device=self.device)[None].repeat(
+            len(env_idx), 1
+        )
+        tgt0 = torch.tensor(self.scene_camera_target, dtype=torch.float32, device=self.device)[None].repeat(
+            len(env_idx), 1
+        )
         if not self.dr.enabled:
             self.camera_mount.set_pose(look_at_pose(eye0, tgt0))
             return
@@ -476,7 +524,7 @@ class TopoBimanualEnv(BaseEnv):
         # global one, so the physics initial state is identical whether DR is on or off.
         idx = env_idx.cpu().numpy()
         rngs = [np.random.default_rng([self._dr_episode_draw(int(i)), int(i), 7919]) for i in idx]
-        u = lambda n: np.stack([r.uniform(-1.0, 1.0, n) for r in rngs]).astype(np.float32)  # noqa: E731
+        u = lambda n: np.stack([r.uniform(-1.0, 1.0, n) for r in rngs]).astype(np.float32)
         eye = eye0 + torch.from_numpy(u(3)).to(self.device) * cfg.camera_pos_noise
         tgt = tgt0 + torch.from_numpy(u(3)).to(self.device) * cfg.camera_target_noise
         roll = torch.from_numpy(u(1)[:, 0]).to(self.device) * cfg.camera_roll_noise
@@ -494,7 +542,9 @@ class TopoBimanualEnv(BaseEnv):
                 paint_group(group, int(i), rngs[k], cfg)
             # Lights live per sub-scene: one per env on the CPU and on the GPU sim (not in GUI single-scene mode).
             for light, color in self._dr_lights.get(i if n_sub > 1 else 0, []):
-                scale = rngs[k].uniform(*cfg.light_intensity_range) * (1 + rngs[k].uniform(-cfg.light_tint, cfg.light_tint, 3))
+                scale = rngs[k].uniform(*cfg.light_intensity_range) * (
+                    1 + rngs[k].uniform(-cfg.light_tint, cfg.light_tint, 3)
+                )
                 light.color = (color * scale).tolist()
             amb = rngs[k].uniform(*cfg.ambient_range)
             self.scene.sub_scenes[i if n_sub > 1 else 0].render_system.ambient_light = [amb, amb, amb]
@@ -530,8 +580,12 @@ class TopoBimanualEnv(BaseEnv):
             self._ever_hv_correct = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._ever_hv_correct |= hv_correct
         info.update(
-            hv=hv.hv.long(), hv_value=hv.value.float(), hv_valid=hv.valid, hv_min_distance=hv.min_distance.float(),
-            hv_correct=hv_correct, ever_hv_correct=self._ever_hv_correct.clone(),
+            hv=hv.hv.long(),
+            hv_value=hv.value.float(),
+            hv_valid=hv.valid,
+            hv_min_distance=hv.min_distance.float(),
+            hv_correct=hv_correct,
+            ever_hv_correct=self._ever_hv_correct.clone(),
         )
         return info
 
@@ -589,7 +643,9 @@ class TopoBimanualEnv(BaseEnv):
         outside = (loop[..., 2] < lo) | (loop[..., 2] > hi)
         keep = ~(is_arm | outside).any(0)  # [N], a column dropped in any env is dropped in all
         if not bool(keep.any()):
-            raise RuntimeError(f"{type(self).__name__}: no virtual-loop point lies on an object; override peek_object_points")
+            raise RuntimeError(
+                f"{type(self).__name__}: no virtual-loop point lies on an object; override peek_object_points"
+            )
         idx = torch.nonzero(keep).reshape(-1).tolist()
         runs: list[list[int]] = [[idx[0]]]
         for i in idx[1:]:  # contiguous loop indices form one object path
@@ -648,7 +704,9 @@ class TopoBimanualEnv(BaseEnv):
                 ids |= {id(c) for c in getattr(link, "_objs", [])}
         return ids
 
-    def arm_contacts(self, arm: int, touch_ok: Sequence[str] = (), penetration_tol: float = 2e-3) -> list[tuple[str, str, float]]:
+    def arm_contacts(
+        self, arm: int, touch_ok: Sequence[str] = (), penetration_tol: float = 2e-3
+    ) -> list[tuple[str, str, float]]:
         """``(body, body, separation)`` of contacts of ``arm``'s links with anything but the actors named in
         ``touch_ok`` (env attributes), penetrating deeper than ``penetration_tol`` m, in the current CPU-sim
         state (after a step)."""
@@ -692,8 +750,9 @@ class TopoBimanualEnv(BaseEnv):
         return super()._step_action(action)
 
 
-def forward_gripper_rot(n: int, device, yaw: torch.Tensor | None = None, pitch: float | torch.Tensor = 0.0,
-                        right_arm: bool = False) -> torch.Tensor:
+def forward_gripper_rot(
+    n: int, device, yaw: torch.Tensor | None = None, pitch: float | torch.Tensor = 0.0, right_arm: bool = False
+) -> torch.Tensor:
     """TCP rotation ``[n, 3, 3]``: approach axis (TCP z) along +x with the fingers opening vertically,
     tilted down by ``pitch`` (rad, about world y) and then turned by ``yaw`` (rad, about world z).
 
@@ -731,8 +790,12 @@ def _check_env_kwargs(qpos_noise: Any, kwargs: dict) -> None:
 
     from mani_skill.envs.utils.system.backend import parse_backend_device_id, sim_backend_name_mapping
 
-    if isinstance(qpos_noise, bool) or not isinstance(qpos_noise, (int, float)) or not math.isfinite(qpos_noise) \
-            or qpos_noise < 0:
+    if (
+        isinstance(qpos_noise, bool)
+        or not isinstance(qpos_noise, (int, float))
+        or not math.isfinite(qpos_noise)
+        or qpos_noise < 0
+    ):
         raise ValueError(f"robot_init_qpos_noise must be a finite number >= 0 (radians), got {qpos_noise!r}")
     num_envs = kwargs.get("num_envs", 1)
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
@@ -741,4 +804,6 @@ def _check_env_kwargs(qpos_noise: Any, kwargs: dict) -> None:
     if backend != "auto":
         name = parse_backend_device_id(backend)[0] if isinstance(backend, str) else backend
         if name not in sim_backend_name_mapping:
-            raise ValueError(f"unknown sim_backend {backend!r}; use 'auto' or one of {sorted(sim_backend_name_mapping)}")
+            raise ValueError(
+                f"unknown sim_backend {backend!r}; use 'auto' or one of {sorted(sim_backend_name_mapping)}"
+            )

@@ -32,6 +32,14 @@ class BoxPickupLeftOracle(box.BoxPickupOracle):
     pass
 
 
-SPEC = TaskSpec(name=NAME, env_id=ENV_ID, oracle=BoxPickupLeftOracle, planning_world=box.planning_world,
-                correction_candidates=box.correction_candidates, active_arm=0, perturb_std=0.02, touch_ok=(),
-                mismatched_starts=True)
+SPEC = TaskSpec(
+    name=NAME,
+    env_id=ENV_ID,
+    oracle=BoxPickupLeftOracle,
+    planning_world=box.planning_world,
+    correction_candidates=box.correction_candidates,
+    active_arm=0,
+    perturb_std=0.02,
+    touch_ok=(),
+    mismatched_starts=True,
+)

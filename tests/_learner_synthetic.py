@@ -8,8 +8,15 @@ from tensordict import TensorDict
 INSTRUCTIONS = ["thread the cable through the loop", "pick up the box from the rack"]
 
 
-def synthetic_examples(n: int = 4, image: int = 32, state_dim: int = 32, action_dim: int = 14, horizon: int = 10,
-                       points: int = 4, seed: int = 0) -> TensorDict:
+def synthetic_examples(
+    n: int = 4,
+    image: int = 32,
+    state_dim: int = 32,
+    action_dim: int = 14,
+    horizon: int = 10,
+    points: int = 4,
+    seed: int = 0,
+) -> TensorDict:
     """``n`` distinct examples: a distinct image colour pattern, state and smooth action chunk each,
     h^v labels tied to the image, waypoints for some and none (nominal) for others."""
     g = torch.Generator().manual_seed(seed)
@@ -19,7 +26,7 @@ def synthetic_examples(n: int = 4, image: int = 32, state_dim: int = 32, action_
         rgb[i] = colour
         q = image // 4
         r, c = divmod(i % 16, 4)
-        rgb[i, r * q:(r + 1) * q, c * q:(c + 1) * q] = 255 - colour  # a bright square whose place encodes i
+        rgb[i, r * q : (r + 1) * q, c * q : (c + 1) * q] = 255 - colour  # a bright square whose place encodes i
     t = torch.linspace(0, 1, horizon)
     phase = torch.rand(n, 1, action_dim, generator=g) * 6.28
     actions = 0.8 * torch.sin(phase + 3 * t[None, :, None])
@@ -56,8 +63,15 @@ class RepeatSampler:
         return self.data[idx]
 
 
-def write_dataset(root, episodes: int = 3, T: int = 12, sources=("nominal", "correction", "continuation"),
-                  image_size=(48, 64), seed: int = 0, object_points: int = 0):
+def write_dataset(
+    root,
+    episodes: int = 3,
+    T: int = 12,
+    sources=("nominal", "correction", "continuation"),
+    image_size=(48, 64),
+    seed: int = 0,
+    object_points: int = 0,
+):
     """A dataset folder of synthetic episodes in the on-disk format (topovla_ms.data); ``object_points > 0``
     makes them PEEK-labellable."""
     from topovla_ms.data.format import DatasetWriter
@@ -65,14 +79,45 @@ def write_dataset(root, episodes: int = 3, T: int = 12, sources=("nominal", "cor
 
     w = DatasetWriter(root, {"seed": seed})
     for i in range(episodes):
-        w.add(synthetic_episode(T, seed=seed + i, source=sources[i % len(sources)], image_size=image_size,
-                                with_env_states=False, object_points=object_points), index=i)
+        w.add(
+            synthetic_episode(
+                T,
+                seed=seed + i,
+                source=sources[i % len(sources)],
+                image_size=image_size,
+                with_env_states=False,
+                object_points=object_points,
+            ),
+            index=i,
+        )
     return root
 
 
-TINY_VLA = ["model.image_size=32", "model.encoder_channels=[16,32]", "model.dim=32", "model.heads=2",
-            "model.context_depth=1", "model.expert_depth=1", "train.batch_size=8", "train.warmup_steps=2",
-            "train.progress=false", "train.log_every=1", "train.plot=false", "data.stats_batches=2"]
-TINY_VLM = ["model.image_size=32", "model.encoder_channels=[16,32]", "model.dim=32", "model.heads=2",
-            "model.depth=1", "model.waypoint_depth=1", "model.max_waypoints=8", "train.batch_size=8",
-            "train.warmup_steps=2", "train.progress=false", "train.log_every=1", "train.plot=false"]
+TINY_VLA = [
+    "model.image_size=32",
+    "model.encoder_channels=[16,32]",
+    "model.dim=32",
+    "model.heads=2",
+    "model.context_depth=1",
+    "model.expert_depth=1",
+    "train.batch_size=8",
+    "train.warmup_steps=2",
+    "train.progress=false",
+    "train.log_every=1",
+    "train.plot=false",
+    "data.stats_batches=2",
+]
+TINY_VLM = [
+    "model.image_size=32",
+    "model.encoder_channels=[16,32]",
+    "model.dim=32",
+    "model.heads=2",
+    "model.depth=1",
+    "model.waypoint_depth=1",
+    "model.max_waypoints=8",
+    "train.batch_size=8",
+    "train.warmup_steps=2",
+    "train.progress=false",
+    "train.log_every=1",
+    "train.plot=false",
+]

@@ -13,8 +13,16 @@ pytestmark = pytest.mark.sim
 
 
 def _cfg(tmp_path, **kw):
-    base = dict(task="box_pickup", out=str(tmp_path / "aug"), episodes=1, num_candidates=2, num_random_candidates=0, image_size=(96, 96),
-                progress=False, rrt={"time_limit_s": 60.0, "max_iters": 150})
+    base = dict(
+        task="box_pickup",
+        out=str(tmp_path / "aug"),
+        episodes=1,
+        num_candidates=2,
+        num_random_candidates=0,
+        image_size=(96, 96),
+        progress=False,
+        rrt={"time_limit_s": 60.0, "max_iters": 150},
+    )
     base.update(kw)
     return A.AugmentConfig(**base)
 
@@ -36,8 +44,16 @@ def test_mismatched_box_pickup_state_is_corrected(box_env, tmp_path):
     seg = A.correct_signature(env, cfg, start, h_star=0, gen=gen)
     assert seg is not None, "no candidate corrected h^v"
     assert A._hv(env.unwrapped.evaluate()) == 1  # the search left the state untouched
-    ep = A.record_segment(env, seg, start, cfg, source="correction", h_star=0,
-                          goal_ok=lambda inf: A._hv_ok(inf, 0), episode_info={"test": True})
+    ep = A.record_segment(
+        env,
+        seg,
+        start,
+        cfg,
+        source="correction",
+        h_star=0,
+        goal_ok=lambda inf: A._hv_ok(inf, 0),
+        episode_info={"test": True},
+    )
     assert ep is not None
     assert ep.source == "correction" and ep.hv[0] == 1 and ep.hv[-1] == 0 and ep.is_success
     assert (ep.prompt_kind[:-1] == 1).all() and (ep.waypoints_len[:-1] >= 1).all()
@@ -87,7 +103,7 @@ def test_continuation_fallback_reaches_subgoal(box_env, tmp_path, monkeypatch):
     outcome, seg = A.continue_task(env, cfg, base, x_plus, h_star=0)
     assert outcome == "fallback" and seg is not None
     tracker, idx, targets, _ = A._subgoal_tracker(env)
-    reach = lambda inf: A._hv_ok(inf, 0) and bool(tracker.reached(env, idx, targets).all())  # noqa: E731
+    reach = lambda inf: A._hv_ok(inf, 0) and bool(tracker.reached(env, idx, targets).all())
     ep = A.record_segment(env, seg, x_plus, cfg, source="continuation", h_star=0, goal_ok=reach, episode_info={})
     assert ep is not None and ep.is_success and ep.source == "continuation"
     assert (ep.prompt_kind[:-1] == 2).all() and (ep.hv == 0).all()
@@ -97,8 +113,15 @@ def test_continuation_fallback_reaches_subgoal(box_env, tmp_path, monkeypatch):
 def test_driver_output_loads(tmp_path):
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
 
-    cfg = _cfg(tmp_path, mismatch_prob=1.0, perturb_every=100, max_steps=1, perturb_std=0.01, num_candidates=1,
-               continue_steps=25)
+    cfg = _cfg(
+        tmp_path,
+        mismatch_prob=1.0,
+        perturb_every=100,
+        max_steps=1,
+        perturb_std=0.01,
+        num_candidates=1,
+        continue_steps=25,
+    )
     counts = A.run_augment(cfg)
     assert counts["instances"] == 1 and counts["perturbations"] == 1
     # a mismatched start perturbed by ~1 cm stays mismatched, and the correction is found and stored
@@ -133,8 +156,9 @@ def test_cable_threading_tip_pulled_back_is_threaded(tmp_path):
         start = A.snapshot(env)
         seg = A.correct_signature(env, cfg, start, h_star=1, gen=torch.Generator().manual_seed(0))
         assert seg is not None
-        ep = A.record_segment(env, seg, start, cfg, source="correction", h_star=1,
-                              goal_ok=lambda inf: A._hv_ok(inf, 1), episode_info={})
+        ep = A.record_segment(
+            env, seg, start, cfg, source="correction", h_star=1, goal_ok=lambda inf: A._hv_ok(inf, 1), episode_info={}
+        )
         assert ep is not None and ep.hv[0] == 0 and ep.hv[-1] == 1 and ep.h_star == 1
     finally:
         env.close()
@@ -149,12 +173,20 @@ def test_cli_set_and_positional_overrides_are_one_syntax(tmp_path):
     A.add_arguments(p)
     yml = tmp_path / "a.yaml"
     yml.write_text("task: cable_threading\nepisodes: 2\nrrt: {max_iters: 50}\n")
-    via_set = A.config_from_args(p.parse_args(["--config", str(yml), "--episodes", "3", "--set", "rrt.time_limit_s=2",
-                                               "--set", "num_candidates=4"]))
-    positional = A.config_from_args(p.parse_args(["--config", str(yml), "--episodes", "3", "rrt.time_limit_s=2",
-                                                  "num_candidates=4"]))
+    via_set = A.config_from_args(
+        p.parse_args(
+            ["--config", str(yml), "--episodes", "3", "--set", "rrt.time_limit_s=2", "--set", "num_candidates=4"]
+        )
+    )
+    positional = A.config_from_args(
+        p.parse_args(["--config", str(yml), "--episodes", "3", "rrt.time_limit_s=2", "num_candidates=4"])
+    )
     assert via_set == positional
-    assert (via_set.task, via_set.episodes, via_set.num_candidates, via_set.rrt) == ("cable_threading", 3, 4,
-                                                                                     {"max_iters": 50, "time_limit_s": 2})
+    assert (via_set.task, via_set.episodes, via_set.num_candidates, via_set.rrt) == (
+        "cable_threading",
+        3,
+        4,
+        {"max_iters": 50, "time_limit_s": 2},
+    )
     with pytest.raises(ConfigError, match="num_candidatez"):
         A.config_from_args(p.parse_args(["--set", "num_candidatez=4"]))

@@ -94,8 +94,9 @@ def test_constructed_states_hv(env):
     info = _info(env)
     assert info["hv"].item() == 1 and info["hv_valid"].item()
     # the left arm through the gate as well: the two crossings cancel -> 0 (wrong, but that's the topology)
-    u._set_arm_tcp(0, idx, torch.tensor([[u.gate_x[0] + 0.07, 0.03, 0.16]]), u.handle_target_rotation()[:, 0],
-                   qpos_noise=0.0)
+    u._set_arm_tcp(
+        0, idx, torch.tensor([[u.gate_x[0] + 0.07, 0.03, 0.16]]), u.handle_target_rotation()[:, 0], qpos_noise=0.0
+    )
     assert _info(env)["hv"].item() == 0
     # both arms outside the posts, in the handles -> 0
     _place_in_handles(env)
@@ -120,8 +121,13 @@ def test_success_on_constructed_states(env):
     assert not _info(env)["success"].item()
     # lifted box but the right TCP outside its handle
     _place_in_handles(env, closed=True)
-    u._set_arm_tcp(1, torch.arange(1), u.grasp_points()[:, 1] - torch.tensor([[0.15, 0.0, 0.0]]),
-                   u.handle_target_rotation()[:, 1], qpos_noise=0.0)
+    u._set_arm_tcp(
+        1,
+        torch.arange(1),
+        u.grasp_points()[:, 1] - torch.tensor([[0.15, 0.0, 0.0]]),
+        u.handle_target_rotation()[:, 1],
+        qpos_noise=0.0,
+    )
     info = _info(env)
     assert not info["in_handle"][0, 1].item() and not info["success"].item()
 

@@ -20,13 +20,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def fake_cfg(out: Path, **kw) -> CollectConfig:
-    return CollectConfig(task="box_pickup", out=str(out), episodes=kw.pop("episodes", 5), progress=False,
-                         image_size=(24, 32), **kw)
+    return CollectConfig(
+        task="box_pickup", out=str(out), episodes=kw.pop("episodes", 5), progress=False, image_size=(24, 32), **kw
+    )
 
 
 def episodes_equal(a: Path, b: Path) -> None:
     da, db = Dataset(a), Dataset(b)
-    strip = lambda rs: [{k: v for k, v in vars(r).items() if k != "seconds"} for r in rs]  # noqa: E731
+    strip = lambda rs: [{k: v for k, v in vars(r).items() if k != "seconds"} for r in rs]
     assert strip(da.records) == strip(db.records)
     for ra, rb in zip(da.stored(success_only=False), db.stored(success_only=False)):
         ea, eb = da.read(ra), db.read(rb)
@@ -37,8 +38,9 @@ def episodes_equal(a: Path, b: Path) -> None:
 
 
 def test_collect_records_successes_and_counts_failures(tmp_path):
-    s = collect(fake_cfg(tmp_path / "d", episodes=6), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: FakeOracle())
+    s = collect(
+        fake_cfg(tmp_path / "d", episodes=6), env_factory=lambda c: FakeTaskEnv(), oracle_factory=lambda e: FakeOracle()
+    )
     assert (s.attempted, s.successes, s.failures, s.skipped) == (6, 4, 2, 0)  # seeds 2 and 5 fail
     assert [r["success"] for r in s.rows] == [True, True, False, True, True, False]
     ds = Dataset(tmp_path / "d")
@@ -51,8 +53,11 @@ def test_collect_records_successes_and_counts_failures(tmp_path):
     assert ep.hv[0] == -1 and ep.hv[-1] == 1 and ep.h_star == 1 and ep.source == "nominal"
     assert ep.env_states["actors"]["obj"][:, 0].tolist() == list(range(13))
     assert "4 succeeded, 2 failed" in format_summary(s)
-    kept = collect(fake_cfg(tmp_path / "k", episodes=3, keep_failed=True), env_factory=lambda c: FakeTaskEnv(),
-                   oracle_factory=lambda e: FakeOracle())
+    kept = collect(
+        fake_cfg(tmp_path / "k", episodes=3, keep_failed=True),
+        env_factory=lambda c: FakeTaskEnv(),
+        oracle_factory=lambda e: FakeOracle(),
+    )
     assert kept.failures == 1 and (tmp_path / "k" / "ep_000002.h5").exists()
     assert read_episode(tmp_path / "k" / "ep_000002.h5").truncated[-1]
 
@@ -64,28 +69,38 @@ def test_episode_errors_count_as_failures(tmp_path):
                 raise RuntimeError("IK diverged")
             return super().act(env)
 
-    s = collect(fake_cfg(tmp_path / "d", episodes=3), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: Flaky())
+    s = collect(
+        fake_cfg(tmp_path / "d", episodes=3), env_factory=lambda c: FakeTaskEnv(), oracle_factory=lambda e: Flaky()
+    )
     assert [r["success"] for r in s.rows] == [True, False, False] and s.failures == 2
     rec = Dataset(tmp_path / "d").records[1]
     assert rec.file is None and "IK diverged" in rec.info["error"]
     with pytest.raises(RuntimeError, match="IK diverged"):
-        collect(fake_cfg(tmp_path / "e", episodes=3, on_error="raise"), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: Flaky())
+        collect(
+            fake_cfg(tmp_path / "e", episodes=3, on_error="raise"),
+            env_factory=lambda c: FakeTaskEnv(),
+            oracle_factory=lambda e: Flaky(),
+        )
 
     class Broken(FakeOracle):
         def act(self, env):
             raise RuntimeError("always broken")
 
     with pytest.raises(RuntimeError, match="always broken"):  # a systematic error stops the run early
-        collect(fake_cfg(tmp_path / "f", episodes=10), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: Broken())
+        collect(
+            fake_cfg(tmp_path / "f", episodes=10),
+            env_factory=lambda c: FakeTaskEnv(),
+            oracle_factory=lambda e: Broken(),
+        )
     assert len(Dataset(tmp_path / "f").records) == 2
 
 
 def test_resume_after_interrupt_matches_uninterrupted_run(tmp_path):
-    collect(fake_cfg(tmp_path / "full", episodes=5), env_factory=lambda c: FakeTaskEnv(),
-            oracle_factory=lambda e: FakeOracle())
+    collect(
+        fake_cfg(tmp_path / "full", episodes=5),
+        env_factory=lambda c: FakeTaskEnv(),
+        oracle_factory=lambda e: FakeOracle(),
+    )
 
     class Crashing(FakeOracle):
         calls = 0
@@ -97,17 +112,29 @@ def test_resume_after_interrupt_matches_uninterrupted_run(tmp_path):
             return super().act(env)
 
     with pytest.raises(KeyboardInterrupt):
-        collect(fake_cfg(tmp_path / "part", episodes=5), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: Crashing())
+        collect(
+            fake_cfg(tmp_path / "part", episodes=5),
+            env_factory=lambda c: FakeTaskEnv(),
+            oracle_factory=lambda e: Crashing(),
+        )
     assert [r.index for r in Dataset(tmp_path / "part").records] == [0, 1]
     with pytest.raises(ValueError, match="--resume"):
-        collect(fake_cfg(tmp_path / "part", episodes=5), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: FakeOracle())
+        collect(
+            fake_cfg(tmp_path / "part", episodes=5),
+            env_factory=lambda c: FakeTaskEnv(),
+            oracle_factory=lambda e: FakeOracle(),
+        )
     with pytest.raises(ValueError, match="different config"):
-        collect(fake_cfg(tmp_path / "part", episodes=5, seed=7, resume=True), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: FakeOracle())
-    s = collect(fake_cfg(tmp_path / "part", episodes=5, resume=True), env_factory=lambda c: FakeTaskEnv(),
-                oracle_factory=lambda e: FakeOracle())
+        collect(
+            fake_cfg(tmp_path / "part", episodes=5, seed=7, resume=True),
+            env_factory=lambda c: FakeTaskEnv(),
+            oracle_factory=lambda e: FakeOracle(),
+        )
+    s = collect(
+        fake_cfg(tmp_path / "part", episodes=5, resume=True),
+        env_factory=lambda c: FakeTaskEnv(),
+        oracle_factory=lambda e: FakeOracle(),
+    )
     assert s.skipped == 2 and s.attempted == 3
     episodes_equal(tmp_path / "full", tmp_path / "part")
 
@@ -134,17 +161,24 @@ _KILLED_RUN = textwrap.dedent(
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(_KILLED_RUN)
-    killed = subprocess.run([sys.executable, str(script), str(tmp_path / "part")], cwd=REPO, capture_output=True,
-                            timeout=300)
+    killed = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "part")], cwd=REPO, capture_output=True, timeout=300
+    )
     assert killed.returncode == -9, killed.stderr.decode()[-2000:]
     part = tmp_path / "part"
     assert (part / "ep_000001.h5").exists() and not (part / "ep_000001.json").exists()
     ds = Dataset(part)
     assert [r.index for r in ds.records] == [0] and len(list(ds)) == 1  # finished work stays readable
-    collect(fake_cfg(part, episodes=4, resume=True), env_factory=lambda c: FakeTaskEnv(),
-            oracle_factory=lambda e: FakeOracle())
-    collect(fake_cfg(tmp_path / "full", episodes=4), env_factory=lambda c: FakeTaskEnv(),
-            oracle_factory=lambda e: FakeOracle())
+    collect(
+        fake_cfg(part, episodes=4, resume=True),
+        env_factory=lambda c: FakeTaskEnv(),
+        oracle_factory=lambda e: FakeOracle(),
+    )
+    collect(
+        fake_cfg(tmp_path / "full", episodes=4),
+        env_factory=lambda c: FakeTaskEnv(),
+        oracle_factory=lambda e: FakeOracle(),
+    )
     episodes_equal(tmp_path / "full", part)
     assert not list(part.glob("*.tmp"))
 
@@ -179,7 +213,7 @@ def test_recorder_batched_envs_end_separately():
 
     env = TwoEnvs()
     _, info = env.reset(seed=0)
-    two = lambda i: {k: torch.cat([v, v]) for k, v in i.items()}  # noqa: E731
+    two = lambda i: {k: torch.cat([v, v]) for k, v in i.items()}
     rec = EpisodeRecorder(env, task="box_pickup", source="correction", max_waypoints=4, subgoal_names=["a"])
     rec.start(two(info), seeds=[10, 11])
     for t in range(6):
@@ -206,8 +240,9 @@ def test_cli_flags_override_yaml(tmp_path):
     y.write_text("task: box_pickup\nepisodes: 50\nseed: 3\nimage_size: [128, 128]\n")
     p = argparse.ArgumentParser()
     add_arguments(p)
-    cfg = config_from_args(p.parse_args(["--config", str(y), "--episodes", "2", "--out", "x",
-                                         "--set", "env_kwargs.mismatch_prob=0.5"]))
+    cfg = config_from_args(
+        p.parse_args(["--config", str(y), "--episodes", "2", "--out", "x", "--set", "env_kwargs.mismatch_prob=0.5"])
+    )
     assert (cfg.episodes, cfg.seed, cfg.image_size, cfg.out) == (2, 3, (128, 128), "x")
     assert cfg.env_kwargs == {"mismatch_prob": 0.5} and cfg.domain_randomization is False
     y.write_text("episode: 5\n")
@@ -220,8 +255,15 @@ def test_tiny_real_box_pickup_collection_replays_bitwise_in_maniskill(tmp_path):
     """One short Box Pickup episode with the real scripted oracle, then ManiSkill's replay tool."""
     import h5py
 
-    cfg = CollectConfig(task="box_pickup", out=str(tmp_path / "d"), episodes=1, image_size=(64, 64), max_steps=20,
-                        keep_failed=True, progress=False)
+    cfg = CollectConfig(
+        task="box_pickup",
+        out=str(tmp_path / "d"),
+        episodes=1,
+        image_size=(64, 64),
+        max_steps=20,
+        keep_failed=True,
+        progress=False,
+    )
     s = collect(cfg)  # the real env and planning.oracle.make_oracle
     assert s.attempted == 1 and s.total_episodes == 1
     path = tmp_path / "d" / "ep_000000.h5"
@@ -240,7 +282,9 @@ def test_tiny_real_box_pickup_collection_replays_bitwise_in_maniskill(tmp_path):
     # process and must land on exactly the recorded env states: the trajectory is self-contained.
     r = subprocess.run(
         [sys.executable, "-m", "topovla_ms.data.replay", "--traj-path", str(path), "--allow-failure", "--save-traj"],
-        cwd=tmp_path, capture_output=True, timeout=600,
+        cwd=tmp_path,
+        capture_output=True,
+        timeout=600,
     )
     assert r.returncode == 0, r.stderr.decode()[-3000:]
     assert b"Replayed 1 episodes" in r.stdout + r.stderr

@@ -41,7 +41,13 @@ def test_spheres_cover_fresh_surface_samples_of_every_link():
 
 
 def test_primitive_signed_distances():
-    w = CollisionWorld([Sphere((0, 0, 0), 0.1), Capsule((1, 0, 0), (1, 0, 1), 0.05), Box((0, 2, 0), (0.1, 0.2, 0.3), (0.7071068, 0, 0, 0.7071068))])
+    w = CollisionWorld(
+        [
+            Sphere((0, 0, 0), 0.1),
+            Capsule((1, 0, 0), (1, 0, 1), 0.05),
+            Box((0, 2, 0), (0.1, 0.2, 0.3), (0.7071068, 0, 0, 0.7071068)),
+        ]
+    )
     p = torch.tensor([[0.3, 0, 0], [1.2, 0, 0.5], [1.0, 0, 1.1], [0, 2, 0], [0.0, 2.0, 0.5], [0.25, 2.0, 0.0]])
     d = w.signed_distance_all(p)
     assert d[0, 0].item() == pytest.approx(0.2, abs=1e-6)
@@ -64,7 +70,9 @@ def test_known_free_and_colliding_configurations(kin):
     far = CollisionChecker(kin, CollisionWorld([Box((tcp[0] + 0.5, tcp[1], tcp[2]), (0.02, 0.02, 0.02))]))
     assert not far.in_collision(rest)
     # elbow folded onto the base: a self-collision the sphere model must see
-    folded = torch.tensor([0.0, 1.7, 0.0, -3.0, 0.0, 3.7, 0.0])  # shoulder down, elbow fully folded: hand on the upper arm
+    folded = torch.tensor(
+        [0.0, 1.7, 0.0, -3.0, 0.0, 3.7, 0.0]
+    )  # shoulder down, elbow fully folded: hand on the upper arm
     assert free.spheres.self_clearance(free.spheres.world_centers(kin.forward(folded).link_poses)) < 0
     assert free.in_collision(folded)
     no_self = CollisionChecker(kin, config=CollisionConfig(self_collision=False))

@@ -120,9 +120,23 @@ def test_maniskill_demo_random_action_runs_our_ids_with_a_quiet_log(tmp_path):
     episode in our default control mode, and the log has none of the known noise: no URDF ``Unknown
     attribute`` lines, no per-env "sapien_cuda not found" warning."""
     r = subprocess.run(
-        [sys.executable, "-m", "mani_skill.examples.demo_random_action", "-e", "topovla_ms.tasks:TopoBoxPickup-v1",
-         "-b", "physx_cpu", "--render-mode", "none", "-s", "0"],
-        cwd=tmp_path, capture_output=True, timeout=600, text=True,
+        [
+            sys.executable,
+            "-m",
+            "mani_skill.examples.demo_random_action",
+            "-e",
+            "topovla_ms.tasks:TopoBoxPickup-v1",
+            "-b",
+            "physx_cpu",
+            "--render-mode",
+            "none",
+            "-s",
+            "0",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        timeout=600,
+        text=True,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Control mode {'panda-0': 'pd_ee_delta_pose', 'panda-1': 'pd_ee_delta_pose'}" in r.stdout
@@ -152,8 +166,13 @@ def test_record_episode_video_with_info_overlay_and_trajectory(tmp_path):
 
     from topovla_ms.video import TopoRecordEpisode
 
-    env = gym.make("TopoBoxPickup-v1", obs_mode="state", render_mode="rgb_array", num_envs=1,
-                   human_render_camera_configs=dict(width=128, height=128))
+    env = gym.make(
+        "TopoBoxPickup-v1",
+        obs_mode="state",
+        render_mode="rgb_array",
+        num_envs=1,
+        human_render_camera_configs=dict(width=128, height=128),
+    )
     env = TopoRecordEpisode(env, str(tmp_path), save_trajectory=True, max_steps_per_video=10)
     assert env.action_space.shape == (14,)
     for seed in (0, 1):
@@ -184,15 +203,24 @@ def test_collected_multi_episode_cable_dataset_replays_exactly(tmp_path):
     from topovla_ms.collect import CollectConfig, collect
     from topovla_ms.data.format import read_episode
 
-    cfg = CollectConfig(task="cable_threading", out=str(tmp_path / "d"), episodes=2, image_size=(16, 16),
-                        max_steps=105, keep_failed=True, progress=False)
+    cfg = CollectConfig(
+        task="cable_threading",
+        out=str(tmp_path / "d"),
+        episodes=2,
+        image_size=(16, 16),
+        max_steps=105,
+        keep_failed=True,
+        progress=False,
+    )
     assert collect(cfg).total_episodes == 2
     path = tmp_path / "d" / "ep_000001.h5"
     ep = read_episode(path)
     assert ep.length == 105
     r = subprocess.run(
         [sys.executable, "-m", "topovla_ms.data.replay", "--traj-path", str(path), "--allow-failure", "--save-traj"],
-        cwd=tmp_path, capture_output=True, timeout=900,
+        cwd=tmp_path,
+        capture_output=True,
+        timeout=900,
     )
     assert r.returncode == 0, r.stderr.decode()[-3000:]
     (replayed,) = (tmp_path / "d").glob("ep_000001.*.h5")

@@ -26,11 +26,37 @@ from topovla_ms.data.loader import LoaderConfig, action_chunks, build_replay_buf
 from topovla_ms.data.synthetic import synthetic_episode
 
 ARRAY_FIELDS = [
-    "actions", "terminated", "truncated", "success", "rewards", "rgb", "state", "hv", "hv_value", "hv_valid",
-    "ee_pose", "subgoal", "waypoints", "waypoints_len", "prompt_kind", "camera_intrinsic", "camera_extrinsic",
+    "actions",
+    "terminated",
+    "truncated",
+    "success",
+    "rewards",
+    "rgb",
+    "state",
+    "hv",
+    "hv_value",
+    "hv_valid",
+    "ee_pose",
+    "subgoal",
+    "waypoints",
+    "waypoints_len",
+    "prompt_kind",
+    "camera_intrinsic",
+    "camera_extrinsic",
 ]
-META_FIELDS = ["task", "instruction", "h_star", "source", "env_id", "env_kwargs", "max_episode_steps",
-               "control_mode", "seed", "subgoal_names", "info"]
+META_FIELDS = [
+    "task",
+    "instruction",
+    "h_star",
+    "source",
+    "env_id",
+    "env_kwargs",
+    "max_episode_steps",
+    "control_mode",
+    "seed",
+    "subgoal_names",
+    "info",
+]
 
 
 def assert_same_episode(a: Episode, b: Episode) -> None:
@@ -175,8 +201,9 @@ def _dataset(root: Path, specs) -> Path:
 
 def test_replay_buffer_frames_match_episodes(tmp_path):
     root = _dataset(tmp_path / "d", [(7, "nominal", True), (12, "correction", True), (5, "nominal", False)])
-    cfg = LoaderConfig(chunk_size=10, image_size=None, draw_prompts=False, batch_size=4,
-                       scratch_dir=str(tmp_path / "mm"))
+    cfg = LoaderConfig(
+        chunk_size=10, image_size=None, draw_prompts=False, batch_size=4, scratch_dir=str(tmp_path / "mm")
+    )
     buf, info = build_replay_buffer(root, cfg)
     assert info.num_episodes == 2 and info.num_frames == 19 and len(buf) == 19  # the failed one is left out
     assert info.instructions == ["pick up the box by its handles"] and info.image_size == (48, 64)
@@ -193,13 +220,14 @@ def test_replay_buffer_frames_match_episodes(tmp_path):
         assert L == ep.waypoints_len[t] and int(all_td["prompt_kind"][i]) == ep.prompt_kind[t]
         np.testing.assert_array_equal(all_td["waypoints"][i, :L].numpy(), ep.waypoints[t, :L])
         n_valid = min(10, ep.length - t)
-        np.testing.assert_array_equal(all_td["action_chunk"][i, :n_valid].numpy(), ep.actions[t: t + n_valid])
+        np.testing.assert_array_equal(all_td["action_chunk"][i, :n_valid].numpy(), ep.actions[t : t + n_valid])
         assert all_td["action_is_pad"][i].tolist() == [k >= n_valid for k in range(10)]
     batch = buf.sample()
     assert batch["rgb"].shape == (4, 48, 64, 3) and batch["rgb"].dtype == torch.uint8
     assert batch["action_chunk"].shape == (4, 10, 14) and batch["waypoints"].shape == (4, 16, 2)
-    only_corr, info2 = build_replay_buffer(root, LoaderConfig(sources=("correction",), image_size=(32, 32),
-                                                              draw_prompts=False, batch_size=3))
+    only_corr, info2 = build_replay_buffer(
+        root, LoaderConfig(sources=("correction",), image_size=(32, 32), draw_prompts=False, batch_size=3)
+    )
     assert info2.num_frames == 12 and only_corr.sample()["rgb"].shape == (3, 32, 32, 3)
 
 
@@ -207,13 +235,16 @@ def test_balanced_sampler_draws_every_class_equally(tmp_path):
     """balance_key="hv": each h^v value is drawn ~equally often however rare it is in the frames; the
     uniform sampler follows the frame counts. Unknown keys are refused."""
     root = _dataset(tmp_path / "d", [(9, "nominal", True), (40, "correction", True), (13, "continuation", True)])
-    uniform, _ = build_replay_buffer(root, LoaderConfig(chunk_size=2, image_size=(8, 8), draw_prompts=False,
-                                                        batch_size=6000, seed=1))
+    uniform, _ = build_replay_buffer(
+        root, LoaderConfig(chunk_size=2, image_size=(8, 8), draw_prompts=False, batch_size=6000, seed=1)
+    )
     labels = uniform[:]["hv"].flatten()
     values, counts = labels.unique(return_counts=True)
     assert len(values) >= 2 and counts.min() < counts.max()  # imbalanced to begin with
-    balanced, _ = build_replay_buffer(root, LoaderConfig(chunk_size=2, image_size=(8, 8), draw_prompts=False,
-                                                         batch_size=6000, seed=1, balance_key="hv"))
+    balanced, _ = build_replay_buffer(
+        root,
+        LoaderConfig(chunk_size=2, image_size=(8, 8), draw_prompts=False, batch_size=6000, seed=1, balance_key="hv"),
+    )
     got = balanced.sample()["hv"].flatten()
     share = torch.stack([(got == v).float().mean() for v in values])
     assert torch.allclose(share, torch.full_like(share, 1 / len(values)), atol=0.03), share
@@ -319,8 +350,9 @@ def _export_source(tmp_path: Path) -> tuple[Path, list[Episode]]:
     root = tmp_path / "src"
     w = DatasetWriter(root, {})
     eps = []
-    for i, (T, source, ok) in enumerate([(9, "nominal", True), (11, "correction", True), (6, "nominal", False),
-                                         (7, "continuation", True)]):
+    for i, (T, source, ok) in enumerate(
+        [(9, "nominal", True), (11, "correction", True), (6, "nominal", False), (7, "continuation", True)]
+    ):
         ep = synthetic_episode(T, seed=i, source=source, success=ok, image_size=(48, 64))
         w.add(ep, index=i)
         if ok:
@@ -405,7 +437,9 @@ def test_lerobot_library_reads_the_export(tmp_path):
 
     root, eps = _export_source(tmp_path)
     export_lerobot(root, tmp_path / "lr", LeRobotExportConfig(image_size=(32, 32), draw_prompts=False))
-    export_lerobot(root, tmp_path / "lr21", LeRobotExportConfig(version="v2.1", image_size=(32, 32), draw_prompts=False))
+    export_lerobot(
+        root, tmp_path / "lr21", LeRobotExportConfig(version="v2.1", image_size=(32, 32), draw_prompts=False)
+    )
     script = (
         "import sys, json\n"
         "from lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
@@ -441,7 +475,10 @@ def test_llamafactory_export_round_trip(tmp_path):
     assert counts == {"images": n_frames, "hv_examples": n_valid, "waypoint_examples": n_frames}
     info = json.loads((out / "dataset_info.json").read_text())
     assert set(info) == {"box_hv", "box_waypoints"}
-    assert info["box_hv"]["formatting"] == "sharegpt" and info["box_hv"]["columns"] == {"messages": "messages", "images": "images"}
+    assert info["box_hv"]["formatting"] == "sharegpt" and info["box_hv"]["columns"] == {
+        "messages": "messages",
+        "images": "images",
+    }
     hv_ex = json.loads((out / "box_hv.json").read_text())
     wp_ex = json.loads((out / "box_waypoints.json").read_text())
     assert len(hv_ex) == n_valid and len(wp_ex) == n_frames
@@ -471,14 +508,36 @@ def test_export_cli(tmp_path, capsys):
     from topovla_ms.cli import main
 
     root, _ = _export_source(tmp_path)
-    assert main(["export", "--format", "llamafactory", "--data", str(root), "--out", str(tmp_path / "a"),
-                 "--every", "5"]) == 0
+    assert (
+        main(["export", "--format", "llamafactory", "--data", str(root), "--out", str(tmp_path / "a"), "--every", "5"])
+        == 0
+    )
     assert "hv_examples" in capsys.readouterr().out
-    assert main(["export", "--format", "lerobot", "--data", str(root), "--out", str(tmp_path / "b"),
-                 "--image-size", "32", "32", "--sources", "nominal", "--lerobot-version", "v2.1"]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "--format",
+                "lerobot",
+                "--data",
+                str(root),
+                "--out",
+                str(tmp_path / "b"),
+                "--image-size",
+                "32",
+                "32",
+                "--sources",
+                "nominal",
+                "--lerobot-version",
+                "v2.1",
+            ]
+        )
+        == 0
+    )
     assert "LeRobot v2.1 dataset" in (o := capsys.readouterr().out) and "1 episodes" in o
-    assert main(["export", "--format", "lerobot", "--data", str(tmp_path / "nothing"), "--out",
-                 str(tmp_path / "c")]) == 2
+    assert (
+        main(["export", "--format", "lerobot", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "c")]) == 2
+    )
 
 
 def test_two_writers_on_one_folder_see_each_other(tmp_path):

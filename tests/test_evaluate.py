@@ -34,18 +34,31 @@ def ckpts(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpts")
     torch.manual_seed(0)
     instructions = [TopoBoxPickupEnv.instruction]
-    vla = NativeVLA(NativeVLAConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2,
-                                    context_depth=1, expert_depth=1, num_inference_steps=2))
+    vla = NativeVLA(
+        NativeVLAConfig(
+            image_size=IMAGE,
+            encoder_channels=(16, 32),
+            dim=32,
+            heads=2,
+            context_depth=1,
+            expert_depth=1,
+            num_inference_steps=2,
+        )
+    )
     vla.save_pretrained(root / "vla")
     state = NormStats(torch.zeros(32), torch.ones(32))
     action = NormStats(torch.zeros(14), torch.full((14,), 0.3))
     Processor(IMAGE, instructions, state_stats=state, action_stats=action).save_pretrained(root / "vla")
-    vlm = NativeVLM(NativeVLMConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1,
-                                    waypoint_depth=1, max_waypoints=4))
+    vlm = NativeVLM(
+        NativeVLMConfig(
+            image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1, waypoint_depth=1, max_waypoints=4
+        )
+    )
     vlm.save_pretrained(root / "vlm")
     Processor(IMAGE, instructions).save_pretrained(root / "vlm")
-    peek = NativePeekVLM(NativePeekVLMConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1,
-                                             waypoint_depth=1))
+    peek = NativePeekVLM(
+        NativePeekVLMConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1, waypoint_depth=1)
+    )
     peek.save_pretrained(root / "peek_vlm")
     Processor(IMAGE, instructions).save_pretrained(root / "peek_vlm")
     return {"vla": str(root / "vla"), "vlm": str(root / "vlm"), "peek_vlm": str(root / "peek_vlm")}
@@ -64,9 +77,13 @@ def without_video(trials):
 @pytest.mark.sim
 def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
     names = ("base", "ours", "peek", "ours-gt", "oracle")
-    methods = [MethodSpec("base", vla=ckpts["vla"]), MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"]),
-               MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]), MethodSpec("ours-gt", vla=ckpts["vla"]),
-               MethodSpec("oracle")]
+    methods = [
+        MethodSpec("base", vla=ckpts["vla"]),
+        MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"]),
+        MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+        MethodSpec("ours-gt", vla=ckpts["vla"]),
+        MethodSpec("oracle"),
+    ]
     cfg = small(videos=1, gt_prompts={"num_candidates": 1, "rrt": {"time_limit_s": 1.0}})
     paths = evaluate(cfg, methods, tmp_path / "a", progress=False)
     trials = load_trials(paths["json"])
@@ -80,10 +97,18 @@ def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
     assert all(t.hv_predictions == 2 for t in ours)  # 20 steps = 2 policy updates, labels valid at the start
     assert all(0 <= t.hv_correct_predictions <= t.hv_predictions for t in ours)
     assert all(t.hv_predictions == 0 for t in trials if t.method != "ours")
-    logged = {(r["method"], r["seed"]): r for r in map(json.loads, (tmp_path / "a" / "trials.jsonl").read_text().splitlines())}
+    logged = {
+        (r["method"], r["seed"]): r for r in map(json.loads, (tmp_path / "a" / "trials.jsonl").read_text().splitlines())
+    }
     for m in ("ours", "ours-gt"):
         assert all(sum(logged[m, s]["prompts"][k] for k in ("none", "correction", "continuation")) == 2 for s in (7, 8))
-    assert logged["ours-gt", 7]["prompts"] == {"none": 2, "correction": 0, "continuation": 0, "plans": 0, "plan_failures": 0}
+    assert logged["ours-gt", 7]["prompts"] == {
+        "none": 2,
+        "correction": 0,
+        "continuation": 0,
+        "plans": 0,
+        "plan_failures": 0,
+    }
     assert logged["ours-gt", 8]["prompts"]["none"] == 0 and logged["ours-gt", 8]["prompts"]["plans"] >= 1
 
     # report files exist and parse
@@ -119,10 +144,13 @@ def test_methods_run_seeded_and_write_reports(ckpts, tmp_path):
 def test_noprompt_and_peek_train_rollouts_and_the_per_update_log(ckpts, tmp_path, monkeypatch):
     """ours-noprompt is ours' VLA on raw images (same checkpoint as base here: identical trials), peek-train is
     PEEK with other checkpoints (the same here: identical to peek); every update is logged."""
-    methods = [MethodSpec("base", vla=ckpts["vla"]), MethodSpec("ours-noprompt", vla=ckpts["vla"]),
-               MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
-               MethodSpec("peek-train", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
-               MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"])]
+    methods = [
+        MethodSpec("base", vla=ckpts["vla"]),
+        MethodSpec("ours-noprompt", vla=ckpts["vla"]),
+        MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+        MethodSpec("peek-train", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+        MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"]),
+    ]
     paths = evaluate(small(), methods, tmp_path / "a", progress=False)
     trials = {(t.method, t.seed): t for t in load_trials(paths["json"])}
     strip = lambda t: {k: v for k, v in asdict(t).items() if k not in ("method", "video", "updates")}
@@ -313,8 +341,12 @@ class _BatchedFakeBox:
     @staticmethod
     def expected(seed: int, horizon: int) -> dict:
         succeeds = seed % 3 != 0
-        return {"success": succeeds, "length": 6 + seed % 5 if succeeds else horizon,
-                "mismatched_start": seed % 2 == 1, "reached_h_star": True}
+        return {
+            "success": succeeds,
+            "length": 6 + seed % 5 if succeeds else horizon,
+            "mismatched_start": seed % 2 == 1,
+            "reached_h_star": True,
+        }
 
     def reset(self, seed=None, options=None):
         seeds = torch.as_tensor([seed] if isinstance(seed, int) else list(seed))
@@ -325,8 +357,7 @@ class _BatchedFakeBox:
     def _info(self) -> dict:
         s, t = self._s, self._t
         hv = torch.where((s % 2 == 1) & (t < 3 + s % 4), 1, 0)
-        return {"hv": hv, "hv_valid": torch.ones_like(hv, dtype=torch.bool),
-                "success": (s % 3 != 0) & (t >= 6 + s % 5)}
+        return {"hv": hv, "hv_valid": torch.ones_like(hv, dtype=torch.bool), "success": (s % 3 != 0) & (t >= 6 + s % 5)}
 
     def step(self, action):
         assert tuple(action.shape) == (self.num_envs, 14) and torch.isfinite(action).all()
@@ -360,8 +391,11 @@ def test_batched_evaluation_matches_one_env_per_trial(ckpts, tmp_path, monkeypat
         return made[-1]
 
     monkeypatch.setattr(ev, "make_env", fake_env)
-    methods = [MethodSpec("base", vla=ckpts["vla"]), MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
-               MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"])]
+    methods = [
+        MethodSpec("base", vla=ckpts["vla"]),
+        MethodSpec("peek", vla=ckpts["vla"], vlm=ckpts["peek_vlm"]),
+        MethodSpec("ours", vla=ckpts["vla"], vlm=ckpts["vlm"]),
+    ]
     batched = small(trials=5, max_steps=horizon, num_envs=3, sim_backend="physx_cuda", videos=1)
     paths = evaluate(batched, methods, tmp_path / "batched", progress=False)
     assert made[0].num_envs == 3
@@ -381,7 +415,10 @@ def test_batched_evaluation_matches_one_env_per_trial(ckpts, tmp_path, monkeypat
     for r in rows:
         if r["method"] == "base":
             assert (r["success"], r["length"], r["reached_h_star"]) == (
-                one[r["seed"]].success, one[r["seed"]].length, one[r["seed"]].reached_h_star)
+                one[r["seed"]].success,
+                one[r["seed"]].length,
+                one[r["seed"]].reached_h_star,
+            )
 
 
 def test_cli_takes_config_and_set_and_flags_override_them(tmp_path):
@@ -395,9 +432,16 @@ def test_cli_takes_config_and_set_and_flags_override_them(tmp_path):
     assert ev.config_from_args(p.parse_args(base)) == EvalConfig()  # no flags: EvalConfig's defaults, as before
     yml = tmp_path / "e.yaml"
     yml.write_text("task: cable_threading\ntrials: 3\nvideos: 0\ngt_prompts: {num_candidates: 4}\n")
-    cfg = ev.config_from_args(p.parse_args(base + ["--config", str(yml), "--set", "trials=5", "--set", "max_steps=9",
-                                                   "--videos", "1"]))
-    assert (cfg.task, cfg.trials, cfg.max_steps, cfg.videos, cfg.gt_prompts) == ("cable_threading", 5, 9, 1, {"num_candidates": 4})
+    cfg = ev.config_from_args(
+        p.parse_args(base + ["--config", str(yml), "--set", "trials=5", "--set", "max_steps=9", "--videos", "1"])
+    )
+    assert (cfg.task, cfg.trials, cfg.max_steps, cfg.videos, cfg.gt_prompts) == (
+        "cable_threading",
+        5,
+        9,
+        1,
+        {"num_candidates": 4},
+    )
     yml.write_text("trails: 3\n")
     with pytest.raises(ConfigError, match="trails"):
         ev.config_from_args(p.parse_args(base + ["--config", str(yml)]))

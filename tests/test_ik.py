@@ -20,7 +20,9 @@ def _random_q(kin, n, seed=0):
 def test_fk_and_jacobian_match_pytorch_kinematics(kin, capfd):
     import pytorch_kinematics as pk
 
-    chain = pk.build_serial_chain_from_urdf(open(panda_urdf_path(), "rb").read(), "panda_hand_tcp").to(dtype=torch.float64)
+    chain = pk.build_serial_chain_from_urdf(open(panda_urdf_path(), "rb").read(), "panda_hand_tcp").to(
+        dtype=torch.float64
+    )
     q = _random_q(kin, 32)
     fk = kin.forward(q)
     ref = chain.forward_kinematics(q, end_only=False)
@@ -64,7 +66,9 @@ def test_ik_flags_unreachable_targets(kin):
 
 def test_ik_limits_enforced_every_iterate(kin):
     # Targets near the edge of the workspace: unconstrained DLS drives joints past their limits here.
-    targets = torch.tensor([[0.0, 0.0, 1.15], [-0.5, 0.0, 0.6], [0.0, -0.7, 0.2], [0.2, 0.1, 0.05]], dtype=torch.float64)
+    targets = torch.tensor(
+        [[0.0, 0.0, 1.15], [-0.5, 0.0, 0.6], [0.0, -0.7, 0.2], [0.2, 0.1, 0.05]], dtype=torch.float64
+    )
     res = solve_ik(kin, targets, config=IKConfig(num_seeds=32, max_step=1.0))
     assert kin.within_limits(res.q, tol=0.0).all()
     # and where it says success, the clamped configuration itself is on target

@@ -29,7 +29,10 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def _dataset(root, episodes: int = 2, T: int = 12, points: int = 10) -> list[Episode]:
     w = DatasetWriter(root, {"test": "peek"})
-    eps = [synthetic_episode(T, seed=i, image_size=IMAGE, object_points=points, with_env_states=False) for i in range(episodes)]
+    eps = [
+        synthetic_episode(T, seed=i, image_size=IMAGE, object_points=points, with_env_states=False)
+        for i in range(episodes)
+    ]
     for ep in eps:
         w.add(ep)
     return eps
@@ -56,7 +59,9 @@ def test_peek_labels_in_the_buffer_match_episode_peek_labels(tmp_path):
     assert info.num_frames == sum(e.length for e in eps) == td.batch_size[0]
     for e, ep in enumerate(eps):
         cam = Camera(ep.camera_intrinsic, ep.camera_extrinsic, *IMAGE)
-        want = episode_peek_labels(ep.ee_pose[..., :3], ep.object_points, cam, gripper_closed=peek_gripper_closed(ep.actions))
+        want = episode_peek_labels(
+            ep.ee_pose[..., :3], ep.object_points, cam, gripper_closed=peek_gripper_closed(ep.actions)
+        )
         assert len(want) == ep.length + 1
         packed = pack_peek(want[: ep.length], 2, 8, 16)
         rows = torch.tensor([index[(e, t)] for t in range(ep.length)])
@@ -89,7 +94,10 @@ def test_peek_batches_black_out_everything_outside_the_masks(tmp_path):
         same = (img[keep] == inside_raw).all(-1)
         assert same.mean() > 0.6  # masked regions keep the observation (the path covers a little of it)
     # "none" and draw_prompts=False leave the observations raw, labels still in the batch
-    for cfg in (LoaderConfig(prompts="peek", draw_prompts=False, image_size=None), LoaderConfig(prompts="none", image_size=None)):
+    for cfg in (
+        LoaderConfig(prompts="peek", draw_prompts=False, image_size=None),
+        LoaderConfig(prompts="none", image_size=None),
+    ):
         b, _ = build_replay_buffer(tmp_path / "d", cfg)
         s = b.sample()
         raws = np.stack([eps[0].rgb[int(t)] for t in s["frame_index"]])
@@ -126,10 +134,30 @@ def test_object_points_round_trip_on_disk(tmp_path):
 def _peek_vlm_run(data_dir, out, steps: int) -> dict:
     return {
         "policy": "native_peek_vlm",
-        "model": dict(image_size=32, encoder_channels=[16, 32], stem_stride=4, dim=64, heads=4, depth=2,
-                      waypoint_depth=1, max_paths=2, max_path_points=8, max_mask_points=16, valid_loss_weight=5.0),
-        "train": dict(output_dir=str(out), steps=steps, batch_size=12, lr=3e-3, warmup_steps=5, progress=False,
-                      plot=False, log_every=10, save_every=0),
+        "model": dict(
+            image_size=32,
+            encoder_channels=[16, 32],
+            stem_stride=4,
+            dim=64,
+            heads=4,
+            depth=2,
+            waypoint_depth=1,
+            max_paths=2,
+            max_path_points=8,
+            max_mask_points=16,
+            valid_loss_weight=5.0,
+        ),
+        "train": dict(
+            output_dir=str(out),
+            steps=steps,
+            batch_size=12,
+            lr=3e-3,
+            warmup_steps=5,
+            progress=False,
+            plot=False,
+            log_every=10,
+            save_every=0,
+        ),
         "data": {"dirs": [str(data_dir)], "targets": "peek"},
     }
 
@@ -168,8 +196,10 @@ def test_peek_vla_batches_are_drawn_from_the_loaders_labels(tmp_path):
     from topovla_ms.train_vla import build_vla_data
 
     eps = _dataset(tmp_path / "d", episodes=1, T=8)
-    cfg = make_config("native_vla", dict(image_size=32, encoder_channels=[16, 32], dim=64, heads=4, context_depth=1,
-                                         expert_depth=1, chunk_size=4))
+    cfg = make_config(
+        "native_vla",
+        dict(image_size=32, encoder_channels=[16, 32], dim=64, heads=4, context_depth=1, expert_depth=1, chunk_size=4),
+    )
     sampler, _, _ = build_vla_data(cfg, {"dirs": [str(tmp_path / "d")], "prompts": "peek", "stats_batches": 1}, 6, 0)
     batch = sampler.sample()
     from topovla_ms.data.loader import resize_images
@@ -188,8 +218,15 @@ def test_envs_expose_object_points_and_the_recorder_stores_them():
     from topovla_ms.data.recorder import EpisodeRecorder
 
     for name in ("cable_threading", "box_pickup"):  # rope_pulling's loop is its centreline as is
-        env = gym.make(tasks.TASKS[name], num_envs=1, obs_mode="state", sim_backend="physx_cpu", reward_mode="none",
-                       camera_width=64, camera_height=48)
+        env = gym.make(
+            tasks.TASKS[name],
+            num_envs=1,
+            obs_mode="state",
+            sim_backend="physx_cpu",
+            reward_mode="none",
+            camera_width=64,
+            camera_height=48,
+        )
         try:
             _, info = env.reset(seed=0)
             u = env.unwrapped
@@ -203,8 +240,10 @@ def test_envs_expose_object_points_and_the_recorder_stores_them():
                 continue
             # Box Pickup: the points lie on the box's handle-to-handle midline
             centres, _ = u.handle_frames()
-            assert torch.allclose(pts[0, 0], centres[0, 0], atol=1e-5) and torch.allclose(pts[0, -1], centres[0, 1], atol=1e-5)
-            blank = lambda: torch.zeros(1, 48, 64, 3, dtype=torch.uint8)  # noqa: E731 - no camera render needed here
+            assert torch.allclose(pts[0, 0], centres[0, 0], atol=1e-5) and torch.allclose(
+                pts[0, -1], centres[0, 1], atol=1e-5
+            )
+            blank = lambda: torch.zeros(1, 48, 64, 3, dtype=torch.uint8)
             rec = EpisodeRecorder(env, task=name, record_env_states=False, render=blank)
             rec.start(info, seeds=[0])
             for _ in range(2):

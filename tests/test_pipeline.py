@@ -57,8 +57,16 @@ def test_tiny_pipeline_end_to_end_deterministic_then_cached_then_partial_rerun(t
         out = tmp_path / "run"
         outcomes = run_pipeline(_tiny(), out_dir=out)
         names = [o.name for o in outcomes]
-        assert names == ["collect", "train_base", "augment", "train_vlm", "train_vla", "train_peek_vlm",
-                         "train_peek_vla", "evaluate"]
+        assert names == [
+            "collect",
+            "train_base",
+            "augment",
+            "train_vlm",
+            "train_vla",
+            "train_peek_vlm",
+            "train_peek_vla",
+            "evaluate",
+        ]
         assert not any(o.skipped for o in outcomes)
         results = json.loads((out / "results.json").read_text())
         methods = {t["method"] for t in results["trials"]}
@@ -91,9 +99,13 @@ def test_tiny_pipeline_end_to_end_deterministic_then_cached_then_partial_rerun(t
         os.chdir(old)
 
 
-@pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in
-                                        [*ROOT.glob("configs/pipeline/*.yaml"), ROOT / "configs/quickstart.yaml",
-                                         ROOT / "configs/tiny.yaml"]))
+@pytest.mark.parametrize(
+    "path",
+    sorted(
+        str(p.relative_to(ROOT))
+        for p in [*ROOT.glob("configs/pipeline/*.yaml"), ROOT / "configs/quickstart.yaml", ROOT / "configs/tiny.yaml"]
+    ),
+)
 def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
     """A typo in a shipped preset must fail here, not an hour into a run."""
     from topovla_ms.augment import AugmentConfig
@@ -107,8 +119,15 @@ def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
     stages = {s.name: s.section for s in build_stages(cfg)}
     load_config(CollectConfig, stages["collect"])
     load_config(AugmentConfig, stages["augment"])
-    for name in ("train_base", "train_vla", "train_vlm", "train_peek_vlm", "train_peek_vla", "train_peek_vlm_dtrain",
-                 "train_peek_vla_dtrain"):
+    for name in (
+        "train_base",
+        "train_vla",
+        "train_vlm",
+        "train_peek_vlm",
+        "train_peek_vla",
+        "train_peek_vlm_dtrain",
+        "train_peek_vla_dtrain",
+    ):
         if name in stages:
             make_config(stages[name]["policy"], stages[name]["model"])
             TrainConfig.from_dict(stages[name]["train"])

@@ -136,7 +136,9 @@ def test_projection_rejects_bad_input(args):
 def test_camera_from_params_accepts_env_and_episode_keys():
     cam = known_camera()
     a = Camera.from_params({"intrinsic_cv": cam.intrinsic_cv, "extrinsic_cv": cam.extrinsic_cv}, (H, W))
-    b = Camera.from_params({"camera_intrinsic": cam.intrinsic_cv.numpy(), "camera_extrinsic": cam.extrinsic_cv.numpy()}, (H, W))
+    b = Camera.from_params(
+        {"camera_intrinsic": cam.intrinsic_cv.numpy(), "camera_extrinsic": cam.extrinsic_cv.numpy()}, (H, W)
+    )
     assert torch.equal(a.intrinsic_cv, b.intrinsic_cv) and torch.equal(a.extrinsic_cv, b.extrinsic_cv)
     with pytest.raises(KeyError):
         Camera.from_params({"K": cam.intrinsic_cv}, (H, W))
@@ -225,7 +227,7 @@ def test_arrow_pixels_lie_on_the_waypoints_in_the_kind_colour(kind):
     wp = torch.tensor([[0.1, 0.2], [0.5, 0.2], [0.5, 0.8]])  # right, then down; head points down
     out = draw_prompt(img, wp, kind)
     want = _blended(DEFAULT_STYLE.color(kind), DEFAULT_STYLE.alpha)
-    px = lambda x, y: out[int(round(y * H - 0.5)), int(round(x * W - 0.5))]  # noqa: E731
+    px = lambda x, y: out[int(round(y * H - 0.5)), int(round(x * W - 0.5))]
     for x, y in [(0.1, 0.2), (0.3, 0.2), (0.5, 0.2), (0.5, 0.5)]:  # on the polyline, fully covered
         assert np.array_equal(px(x, y), want), (x, y, px(x, y))
     # the arrowhead: just behind the tip, wider than the line
@@ -262,7 +264,11 @@ def test_empty_waypoints_leave_the_image_byte_identical():
 def test_draw_prompts_batched_matches_single_and_is_deterministic():
     rng = np.random.default_rng(2)
     imgs = torch.from_numpy(rng.integers(0, 256, (3, H, W, 3), dtype=np.uint8))
-    seqs = [torch.tensor([[0.2, 0.2], [0.8, 0.6]]), torch.zeros(0, 2), torch.tensor([[0.7, 0.7], [0.3, 0.5], [0.2, 0.1]])]
+    seqs = [
+        torch.tensor([[0.2, 0.2], [0.8, 0.6]]),
+        torch.zeros(0, 2),
+        torch.tensor([[0.7, 0.7], [0.3, 0.5], [0.2, 0.1]]),
+    ]
     w, n = pad_waypoints(seqs, 8)
     kinds = torch.tensor([1, 0, 2])
     out = draw_prompts(imgs, w, n, kinds)
@@ -311,7 +317,9 @@ _ALPHABET = list("<wp>/()0123456789,.-+ \n\thv") + ["<wp>", "</wp>", "<hv>", "</
 
 def _fuzz_texts(n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
-    valid = [format_waypoints(torch.rand(int(k), 2, generator=torch.Generator().manual_seed(int(k)))) for k in range(1, 6)]
+    valid = [
+        format_waypoints(torch.rand(int(k), 2, generator=torch.Generator().manual_seed(int(k)))) for k in range(1, 6)
+    ]
     for i in range(n):
         r = i % 4
         if r == 0:
@@ -332,7 +340,15 @@ def _fuzz_texts(n: int, seed: int = 0):
             yield "".join(s)
         else:
             yield "".join(chr(int(c)) for c in rng.integers(0, 0x2FFF, size=int(rng.integers(0, 30))))
-    yield from (None, 12, 3.5, ["<wp>"], "<wp>" + "9" * 5000 + "</wp>", "<wp>" + "(1,2)," * 5000 + "</wp>", "x" * 200_000)
+    yield from (
+        None,
+        12,
+        3.5,
+        ["<wp>"],
+        "<wp>" + "9" * 5000 + "</wp>",
+        "<wp>" + "(1,2)," * 5000 + "</wp>",
+        "x" * 200_000,
+    )
 
 
 def test_waypoint_text_round_trip():
@@ -490,8 +506,15 @@ def test_peek_text_round_trip():
     text = format_peek(prompt)
     assert text == "TRAJECTORY: <ans>[(0.61, 0.50), (0.48, 0.45)]</ans> MASK: <ans>[(0.30, 0.20)]</ans>"
     back, reason = parse_peek(text)
-    assert reason is None and torch.allclose(back.paths[0], prompt.paths[0]) and torch.allclose(back.mask_points, prompt.mask_points)
-    two = PeekPrompt(paths=(torch.tensor([[0.1, 0.1], [0.2, 0.2]]), torch.tensor([[0.9, 0.9], [0.8, 0.8]])), mask_points=torch.zeros(0, 2))
+    assert (
+        reason is None
+        and torch.allclose(back.paths[0], prompt.paths[0])
+        and torch.allclose(back.mask_points, prompt.mask_points)
+    )
+    two = PeekPrompt(
+        paths=(torch.tensor([[0.1, 0.1], [0.2, 0.2]]), torch.tensor([[0.9, 0.9], [0.8, 0.8]])),
+        mask_points=torch.zeros(0, 2),
+    )
     back2, reason = parse_peek(format_peek(two))
     assert reason is None and len(back2.paths) == 2 and back2.mask_points.shape == (0, 2)
     bad, reason = parse_peek("TRAJECTORY: <ans>[(0.1, 0.2) (0.3, 0.4)]</ans> MASK: <ans>[]</ans>")
@@ -519,11 +542,13 @@ def test_gallery_writes_panels_with_parseable_targets(tmp_path):
     panel = cv2.imread(str(tmp_path / "box_pickup_correction.png"))[..., ::-1]
     right = panel[28:, panel.shape[1] // 2 + 2 :].astype(int)
     left = panel[28:, : panel.shape[1] // 2 - 2].astype(int)
-    cyan = lambda im: ((im[..., 0] < 60) & (im[..., 1] > 190) & (im[..., 2] > 190)).sum()  # noqa: E731
+    cyan = lambda im: ((im[..., 0] < 60) & (im[..., 1] > 190) & (im[..., 2] > 190)).sum()
     assert cyan(right) > 50 and cyan(left) == 0  # the prompt is on the prompted half only
     index = (tmp_path / "index.md").read_text()
     targets = re.findall(r"Target: `(<wp>.*?</wp>)`", index)
-    assert len(targets) == 5 and all(parse_waypoints(t)[1] is None and parse_waypoints(t)[0].shape[0] >= 2 for t in targets)
+    assert len(targets) == 5 and all(
+        parse_waypoints(t)[1] is None and parse_waypoints(t)[0].shape[0] >= 2 for t in targets
+    )
     peeks = re.findall(r"Target: `(TRAJECTORY:.*?)`", index)
     assert len(peeks) == 3 and all(parse_peek(t)[1] is None for t in peeks)
 
@@ -592,7 +617,9 @@ def test_question_texts_and_one_way_prompt_layering():
     # raster <- prompts <- peek: no module imports one above it, and no private name crosses a module
     assert not {n for n in imported(prompts) if "peek" in n}
     assert not {n for n in imported(raster) if n.startswith("topovla_ms")}
-    assert not {n for n in imported(peek) if n.startswith("topovla_ms.prompts.") and n.rsplit(".", 1)[1].startswith("_")}
+    assert not {
+        n for n in imported(peek) if n.startswith("topovla_ms.prompts.") and n.rsplit(".", 1)[1].startswith("_")
+    }
     assert not hasattr(prompts, "__getattr__") and not hasattr(prompts, "draw_peek")
     # one PEEK_KEYS (pack_peek's fields) and one prompt-kind enum
     packed = peek.pack_peek([peek.PeekPrompt((), torch.zeros(0, 2))])

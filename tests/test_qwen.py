@@ -12,12 +12,12 @@ import torch
 pytest.importorskip("transformers", reason="Qwen3-VL adapter needs the dev/qwen extra (transformers>=5, peft)")
 pytest.importorskip("peft", reason="Qwen3-VL adapter needs the dev/qwen extra (transformers>=5, peft)")
 
-from topovla_ms.learners import hf_compat  # noqa: E402
-from topovla_ms.learners.vlm import qwen  # noqa: E402
-from topovla_ms.learners.vlm.configuration_qwen import QwenVLMConfig  # noqa: E402
-from topovla_ms.learners.vlm.qwen import QwenVLM, build_tiny_qwen3vl  # noqa: E402
-from topovla_ms.policies import VLMPolicy  # noqa: E402
-from topovla_ms.prompts import parse_waypoints  # noqa: E402
+from topovla_ms.learners import hf_compat
+from topovla_ms.learners.vlm import qwen
+from topovla_ms.learners.vlm.configuration_qwen import QwenVLMConfig
+from topovla_ms.learners.vlm.qwen import QwenVLM, build_tiny_qwen3vl
+from topovla_ms.policies import VLMPolicy
+from topovla_ms.prompts import parse_waypoints
 
 INSTR = ["lift the box with both arms"] * 2
 

@@ -32,8 +32,9 @@ def _log_to_this_tests_stderr():
     them at this test's stderr, so a warning is a warning and not a 'Logging error' traceback."""
     import logging
 
-    loggers = [logging.getLogger()] + [x for x in logging.root.manager.loggerDict.values()
-                                       if isinstance(x, logging.Logger)]
+    loggers = [logging.getLogger()] + [
+        x for x in logging.root.manager.loggerDict.values() if isinstance(x, logging.Logger)
+    ]
     for logger in loggers:
         for h in logger.handlers:
             if type(h) is logging.StreamHandler and h.stream not in (sys.stderr, sys.stdout):
@@ -55,12 +56,23 @@ def _tree(root: Path) -> dict[str, bytes]:
 def _episodes_equal(a: Path, b: Path) -> None:
     """Same manifest (but the timings) and the same arrays in every stored episode."""
     da, db = Dataset(a), Dataset(b)
-    strip = lambda rs: [{k: v for k, v in vars(r).items() if k != "seconds"} for r in rs]  # noqa: E731
+    strip = lambda rs: [{k: v for k, v in vars(r).items() if k != "seconds"} for r in rs]
     assert strip(da.records) == strip(db.records)
     for ra, rb in zip(da.stored(success_only=False), db.stored(success_only=False)):
         ea, eb = da.read(ra), db.read(rb)
-        for name in ("actions", "rgb", "state", "hv", "hv_value", "ee_pose", "subgoal", "success", "terminated",
-                     "waypoints", "prompt_kind"):
+        for name in (
+            "actions",
+            "rgb",
+            "state",
+            "hv",
+            "hv_value",
+            "ee_pose",
+            "subgoal",
+            "success",
+            "terminated",
+            "waypoints",
+            "prompt_kind",
+        ):
             np.testing.assert_array_equal(getattr(ea, name), getattr(eb, name), err_msg=name)
 
 
@@ -117,21 +129,83 @@ def test_export_failure_leaves_the_old_output_and_overwrite_swaps_at_the_end(tmp
 
 # ------------------------------------------------------------------------------ 3. train over a run
 def _tiny_run(tmp_path: Path, data: Path, out: Path, steps: int = 6) -> list[str]:
-    return ["--data", str(data), "--output", str(out), "--steps", str(steps),
-            "--set", "model.image_size=48", "--set", "model.stem_stride=4", "--set", "model.encoder_channels=[8, 16, 16]",
-            "--set", "model.dim=16", "--set", "model.heads=2", "--set", "model.context_depth=1",
-            "--set", "model.expert_depth=1", "--set", "train.batch_size=4", "--set", "train.warmup_steps=1",
-            "--set", "train.save_every=3", "--set", "train.log_every=1", "--set", "train.plot=false",
-            "--set", "train.progress=false", "--set", "train.num_threads=1", "--set", "data.stats_batches=1"]
+    return [
+        "--data",
+        str(data),
+        "--output",
+        str(out),
+        "--steps",
+        str(steps),
+        "--set",
+        "model.image_size=48",
+        "--set",
+        "model.stem_stride=4",
+        "--set",
+        "model.encoder_channels=[8, 16, 16]",
+        "--set",
+        "model.dim=16",
+        "--set",
+        "model.heads=2",
+        "--set",
+        "model.context_depth=1",
+        "--set",
+        "model.expert_depth=1",
+        "--set",
+        "train.batch_size=4",
+        "--set",
+        "train.warmup_steps=1",
+        "--set",
+        "train.save_every=3",
+        "--set",
+        "train.log_every=1",
+        "--set",
+        "train.plot=false",
+        "--set",
+        "train.progress=false",
+        "--set",
+        "train.num_threads=1",
+        "--set",
+        "data.stats_batches=1",
+    ]
 
 
 def _tiny_vlm_run(data: Path, out: Path, steps: int = 2) -> list[str]:
-    return ["--data", str(data), "--output", str(out), "--steps", str(steps),
-            "--set", "model.image_size=48", "--set", "model.stem_stride=4", "--set", "model.encoder_channels=[8, 16, 16]",
-            "--set", "model.dim=16", "--set", "model.heads=2", "--set", "model.depth=1", "--set", "model.waypoint_depth=1",
-            "--set", "train.batch_size=4", "--set", "train.warmup_steps=1", "--set", "train.save_every=0",
-            "--set", "train.plot=false", "--set", "train.progress=false", "--set", "train.num_threads=1",
-            "--set", "train.eval_every=0"]
+    return [
+        "--data",
+        str(data),
+        "--output",
+        str(out),
+        "--steps",
+        str(steps),
+        "--set",
+        "model.image_size=48",
+        "--set",
+        "model.stem_stride=4",
+        "--set",
+        "model.encoder_channels=[8, 16, 16]",
+        "--set",
+        "model.dim=16",
+        "--set",
+        "model.heads=2",
+        "--set",
+        "model.depth=1",
+        "--set",
+        "model.waypoint_depth=1",
+        "--set",
+        "train.batch_size=4",
+        "--set",
+        "train.warmup_steps=1",
+        "--set",
+        "train.save_every=0",
+        "--set",
+        "train.plot=false",
+        "--set",
+        "train.progress=false",
+        "--set",
+        "train.num_threads=1",
+        "--set",
+        "train.eval_every=0",
+    ]
 
 
 @pytest.mark.usefixtures("one_thread")
@@ -153,15 +227,18 @@ def test_training_refuses_to_overwrite_an_existing_run(tmp_path, capsys, command
 
 
 # ------------------------------------------------------------------------------ 4. config holes
-@pytest.mark.parametrize("yaml_text, sets, expect", [
-    ("trian:\n  steps: 3\n", [], "unknown top-level section(s) ['trian']"),
-    ("", [], "the config file is empty"),
-    ("train:\n  steps: ten\n", [], "train.steps: expected an int, got 'ten'"),
-    ("train: {}\n", ["train.steps=abc"], "train.steps: expected an int, got 'abc'"),
-    ("model:\n  dim: big\n", [], "model.dim: expected an int, got 'big'"),
-    ("model:\n  dimm: 3\n", [], "model: unknown key(s) ['dimm']"),
-    ("train: [1, 2]\n", [], "train: expected a mapping"),
-])
+@pytest.mark.parametrize(
+    "yaml_text, sets, expect",
+    [
+        ("trian:\n  steps: 3\n", [], "unknown top-level section(s) ['trian']"),
+        ("", [], "the config file is empty"),
+        ("train:\n  steps: ten\n", [], "train.steps: expected an int, got 'ten'"),
+        ("train: {}\n", ["train.steps=abc"], "train.steps: expected an int, got 'abc'"),
+        ("model:\n  dim: big\n", [], "model.dim: expected an int, got 'big'"),
+        ("model:\n  dimm: 3\n", [], "model: unknown key(s) ['dimm']"),
+        ("train: [1, 2]\n", [], "train: expected a mapping"),
+    ],
+)
 @pytest.mark.parametrize("command", ["train-vla", "train-vlm"])
 def test_run_config_errors_name_the_key_and_type(tmp_path, capsys, command, yaml_text, sets, expect):
     cfg = tmp_path / "c.yaml"
@@ -207,7 +284,9 @@ def test_pipeline_checks_every_section_before_running_anything(tmp_path, capsys)
     (tmp_path / "nostage.yaml").write_text("task: box_pickup\n")
     rc, err = _cli(capsys, "pipeline", "--config", tmp_path / "nostage.yaml", "--out", tmp_path / "out")
     assert rc == 2 and "no stage" in _one_line(err)
-    rc, err = _cli(capsys, "pipeline", "--config", REPO / "configs" / "tiny.yaml", "--out", tmp_path / "out", "--jobs", "0")
+    rc, err = _cli(
+        capsys, "pipeline", "--config", REPO / "configs" / "tiny.yaml", "--out", tmp_path / "out", "--jobs", "0"
+    )
     assert rc == 2 and "jobs" in _one_line(err) and not (tmp_path / "out").exists()
 
 
@@ -231,7 +310,9 @@ def test_os_errors_are_one_line_naming_the_path(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(C, "collect", denied)
     rc, err = _cli(capsys, "collect", "--episodes", "1", "--out", tmp_path / "ro")
-    assert rc == 1 and _one_line(err) == f"topovla collect: error: {tmp_path / 'ro' / 'manifest.json'}: Permission denied"
+    assert (
+        rc == 1 and _one_line(err) == f"topovla collect: error: {tmp_path / 'ro' / 'manifest.json'}: Permission denied"
+    )
 
 
 # ------------------------------------------------------------------------------ 6. resume checks files
@@ -240,8 +321,11 @@ def test_collect_resume_redoes_a_truncated_episode(tmp_path, capsys):
     from topovla_ms.data.synthetic import FakeOracle, FakeTaskEnv
 
     def run(out, **kw):
-        return collect(CollectConfig(out=str(out), episodes=3, image_size=(24, 32), progress=False, **kw),
-                       env_factory=lambda c: FakeTaskEnv(), oracle_factory=lambda e: FakeOracle())
+        return collect(
+            CollectConfig(out=str(out), episodes=3, image_size=(24, 32), progress=False, **kw),
+            env_factory=lambda c: FakeTaskEnv(),
+            oracle_factory=lambda e: FakeOracle(),
+        )
 
     run(tmp_path / "full")
     run(tmp_path / "part")
@@ -274,8 +358,9 @@ def test_resume_skips_a_torn_last_metrics_line(tmp_path):
 
     g = torch.Generator().manual_seed(0)
     data = [{"x": torch.randn(4, 2, generator=g), "y": torch.randn(4, 1, generator=g)}]
-    cfg = dict(output_dir=str(tmp_path / "run"), steps=4, save_every=2, log_every=1, warmup_steps=1,
-               progress=False, plot=False)
+    cfg = dict(
+        output_dir=str(tmp_path / "run"), steps=4, save_every=2, log_every=1, warmup_steps=1, progress=False, plot=False
+    )
     train(Lin(), data, TrainConfig(**{**cfg, "steps": 2}))
     metrics = tmp_path / "run" / "metrics.jsonl"
     with metrics.open("a") as f:
@@ -324,8 +409,14 @@ _AUGMENT_RUN = textwrap.dedent(
 
 def _augment(script: Path, out: Path, *, resume: bool = False, kill_at: str | None = None):
     env = {**os.environ, "KILL_AT": kill_at or "", "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, str(script), str(out), *(["resume"] if resume else [])], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, str(script), str(out), *(["resume"] if resume else [])],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_augment_resume_after_kill_in_mid_instance_matches_uninterrupted_run(tmp_path):
@@ -425,8 +516,14 @@ def test_train_vla_resume_after_kill_matches_uninterrupted_run(tmp_path):
     def run(out, *extra, kill=""):
         argv = ["train-vla", *_tiny_run(tmp_path, data, out, steps=6), *extra]
         env = {**os.environ, "KILL_AFTER_CHECKPOINT": kill, "OMP_NUM_THREADS": "1"}
-        return subprocess.run([sys.executable, str(script), json.dumps(argv)], cwd=REPO, env=env,
-                              capture_output=True, text=True, timeout=300)
+        return subprocess.run(
+            [sys.executable, str(script), json.dumps(argv)],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
 
     full = run(tmp_path / "full")
     assert full.returncode == 0, full.stderr[-2000:]
@@ -436,13 +533,15 @@ def test_train_vla_resume_after_kill_matches_uninterrupted_run(tmp_path):
     assert refused.returncode == 2 and "--resume" in refused.stderr
     resumed = run(tmp_path / "part", "--resume")  # ... and --resume continues it past the torn line
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    ckpt = lambda run: load_file(str(tmp_path / run / "checkpoints" / "step_0000006" / "model.safetensors"))  # noqa: E731
+    ckpt = lambda run: load_file(str(tmp_path / run / "checkpoints" / "step_0000006" / "model.safetensors"))
     a, b = ckpt("full"), ckpt("part")
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    rows = lambda run: [{k: v for k, v in r.items() if k not in ("samples_per_s", "elapsed_s")}  # noqa: E731
-                        for r in read_metrics(tmp_path / run / "metrics.jsonl")]
+    rows = lambda run: [
+        {k: v for k, v in r.items() if k not in ("samples_per_s", "elapsed_s")}
+        for r in read_metrics(tmp_path / run / "metrics.jsonl")
+    ]
     assert rows("full") == rows("part") and [r["step"] for r in rows("part")] == [1, 2, 3, 4, 5, 6]
 
 
@@ -483,12 +582,15 @@ def test_results_json_is_strict_json(tmp_path):
     assert load_trials(paths["json"]) == trials
 
 
-@pytest.mark.parametrize("kwargs, expect", [
-    ({"robot_init_qpos_noise": float("nan")}, "robot_init_qpos_noise"),
-    ({"robot_init_qpos_noise": -0.1}, "robot_init_qpos_noise"),
-    ({"num_envs": 0}, "num_envs must be an integer >= 1"),
-    ({"sim_backend": "bogus"}, "unknown sim_backend 'bogus'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, expect",
+    [
+        ({"robot_init_qpos_noise": float("nan")}, "robot_init_qpos_noise"),
+        ({"robot_init_qpos_noise": -0.1}, "robot_init_qpos_noise"),
+        ({"num_envs": 0}, "num_envs must be an integer >= 1"),
+        ({"sim_backend": "bogus"}, "unknown sim_backend 'bogus'"),
+    ],
+)
 def test_env_settings_get_one_clear_error(kwargs, expect):
     import gymnasium as gym
 
@@ -542,8 +644,14 @@ def test_real_collect_killed_mid_write_resumes_to_the_uninterrupted_dataset(tmp_
 
     def run(out, *extra, kill=""):
         env = {**os.environ, "KILL_AT": kill, "OMP_NUM_THREADS": "1"}
-        return subprocess.run([sys.executable, str(script), str(out), *extra], cwd=REPO, env=env,
-                              capture_output=True, text=True, timeout=300)
+        return subprocess.run(
+            [sys.executable, str(script), str(out), *extra],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
 
     full = run(tmp_path / "full")
     assert full.returncode == 0, full.stderr[-2000:]

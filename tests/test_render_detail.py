@@ -42,7 +42,9 @@ def test_low_poly_meshes_keep_surface_frames_and_materials(name):
         np.testing.assert_allclose(low.graph[node][0], full.graph[node][0], atol=1e-7)
         assert low.graph[node][1] == full.graph[node][1]
     for g, mesh in full.geometry.items():
-        np.testing.assert_array_equal(low.geometry[g].visual.material.baseColorFactor, mesh.visual.material.baseColorFactor)
+        np.testing.assert_array_equal(
+            low.geometry[g].visual.material.baseColorFactor, mesh.visual.material.baseColorFactor
+        )
     n_full = sum(len(m.faces) for m in full.geometry.values())
     n_low = sum(len(m.faces) for m in low.geometry.values())
     assert n_low <= 0.2 * n_full or n_full < 1000, (n_low, n_full)
@@ -56,7 +58,9 @@ def test_low_poly_meshes_keep_surface_frames_and_materials(name):
 
 
 def test_low_poly_arm_is_a_small_fraction_of_the_full_one():
-    faces = lambda d: sum(len(m.faces) for f in sorted(_visual_dir().glob("*.glb")) for m in _load(d / f.name).geometry.values())  # noqa: E731
+    faces = lambda d: sum(
+        len(m.faces) for f in sorted(_visual_dir().glob("*.glb")) for m in _load(d / f.name).geometry.values()
+    )
     n_full, n_low = faces(_visual_dir()), faces(rd.LOW_POLY_DIR)
     assert n_full > 130000 and n_low < 0.1 * n_full, (n_low, n_full)
 
@@ -83,7 +87,7 @@ def test_low_poly_urdf_only_changes_visual_files():
 
     full = ET.parse(rd._maniskill_panda_dir() / "panda_v2.urdf").getroot()
     low = ET.parse(rd.low_poly_urdf()).getroot()
-    strip = lambda root: [(e.tag, {k: v for k, v in e.attrib.items() if k != "filename"}) for e in root.iter()]  # noqa: E731
+    strip = lambda root: [(e.tag, {k: v for k, v in e.attrib.items() if k != "filename"}) for e in root.iter()]
     assert strip(full) == strip(low)  # same links, joints, origins, inertia, limits
     for kind in ("visual", "collision"):
         for f, lo in zip(full.iter(kind), low.iter(kind)):
@@ -180,7 +184,9 @@ def test_segmentation_masks_match_the_full_meshes():
             cam = u.scene.sensors["scene_camera"]
             u.scene.update_render(update_sensors=True, update_human_render_cameras=False)
             cam.capture()
-            segs[detail] = cam.get_obs(rgb=False, depth=False, segmentation=True, position=False)["segmentation"][0, ..., 0].numpy()
+            segs[detail] = cam.get_obs(rgb=False, depth=False, segmentation=True, position=False)["segmentation"][
+                0, ..., 0
+            ].numpy()
             ids[detail] = dict(
                 robot=[o.entity.per_scene_id for a in u.agent.agents for link in a.robot.links for o in link._objs],
                 box=[u.box._objs[0].per_scene_id],

@@ -20,10 +20,24 @@ def _trials():
     ts = []
     for seed in range(10):
         mm = seed % 2 == 0
-        ts.append(TrialResult("base", "box_pickup", seed, success=not mm, mismatched_start=mm,
-                              reached_h_star=not mm, length=100))
-        ts.append(TrialResult("ours", "box_pickup", seed, success=seed != 0, mismatched_start=mm,
-                              reached_h_star=True, length=120, hv_predictions=10, hv_correct_predictions=9))
+        ts.append(
+            TrialResult(
+                "base", "box_pickup", seed, success=not mm, mismatched_start=mm, reached_h_star=not mm, length=100
+            )
+        )
+        ts.append(
+            TrialResult(
+                "ours",
+                "box_pickup",
+                seed,
+                success=seed != 0,
+                mismatched_start=mm,
+                reached_h_star=True,
+                length=120,
+                hv_predictions=10,
+                hv_correct_predictions=9,
+            )
+        )
     return ts
 
 

@@ -135,8 +135,10 @@ def test_rope_tip_starts_beyond_reach_and_success_on_built_state(rope_env):
     c = u.rope_config
     goal = u.goal_pos[0]
     yaw = np.pi / 2  # rope runs along +y, ending at the goal
-    root = torch.tensor([[goal[0], goal[1] - c.length + 0.5 * c.link_length, c.radius + 0.002,
-                          np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]], dtype=torch.float32)
+    root = torch.tensor(
+        [[goal[0], goal[1] - c.length + 0.5 * c.link_length, c.radius + 0.002, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]],
+        dtype=torch.float32,
+    )
     u.rope.set_configuration(Pose.create(root), torch.zeros(1, c.num_joints))
     info = u.evaluate()
     assert bool(info["success"]) and int(info["hv"]) == 0 and float(info["tip_to_goal"]) < 0.01
@@ -161,8 +163,9 @@ def test_cable_threaded_state_gives_hv_1_and_success(cable_env):
     def place_straight(offset):
         # a straight cable along the axis whose tip ends at the goal (+ offset), anchor far behind the ring
         start = goal + offset - axis * c.length
-        root = torch.cat([start + axis * 0.5 * c.link_length,
-                          torch.tensor([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])])[None].float()
+        root = torch.cat([start + axis * 0.5 * c.link_length, torch.tensor([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])])[
+            None
+        ].float()
         u.cable.set_configuration(Pose.create(root), torch.zeros(1, c.num_joints))
 
     place_straight(torch.zeros(3))
@@ -172,8 +175,9 @@ def test_cable_threaded_state_gives_hv_1_and_success(cable_env):
     assert not bool(info["success"]), "nobody holds the tip: not a success"
     # the left gripper closes on the tip link
     tip_link = u.cable.link_positions()[:, -1]
-    set_arm_top_down(u, 0, torch.tensor([0]), tip_link, top_down_rot(axis[None], tip_link - u.left_agent.robot.pose.p),
-                     exact=True)
+    set_arm_top_down(
+        u, 0, torch.tensor([0]), tip_link, top_down_rot(axis[None], tip_link - u.left_agent.robot.pose.p), exact=True
+    )
     q = u.left_agent.robot.get_qpos().clone()
     q[:, 7:] = c.radius - 0.002
     u.left_agent.reset(q)
@@ -183,8 +187,12 @@ def test_cable_threaded_state_gives_hv_1_and_success(cable_env):
     side = torch.cross(torch.tensor([0.0, 0.0, 1.0]), axis, dim=0)
     start = goal - axis * 0.3
     # route: a straight cable passing 0.2 m beside the ring centre, ending at the goal: bend it at the end
-    root = torch.cat([start + side * 0.2 - axis * (c.length - 0.3) + axis * 0.5 * c.link_length,
-                      torch.tensor([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])])[None].float()
+    root = torch.cat(
+        [
+            start + side * 0.2 - axis * (c.length - 0.3) + axis * 0.5 * c.link_length,
+            torch.tensor([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),
+        ]
+    )[None].float()
     u.cable.set_configuration(Pose.create(root), torch.zeros(1, c.num_joints))
     info = u.evaluate()
     assert int(info["hv"]) == 0 and not bool(info["success"])

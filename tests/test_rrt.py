@@ -65,7 +65,9 @@ def test_impossible_query_fails_cleanly():
     assert res.reason in ("iteration_limit", "time_limit") and res.goal_error > 0.5
     # a goal enclosed by a box the arm cannot enter
     wall = CollisionWorld([Box((0.6, 0.0, 0.4), (0.12, 0.12, 0.12), name="crate")])
-    res = JTRRTPlanner(CollisionChecker(kin, wall), JTRRTConfig(max_iters=15, time_limit_s=5)).plan(kin.rest_qpos, torch.tensor([0.6, 0.0, 0.4]))
+    res = JTRRTPlanner(CollisionChecker(kin, wall), JTRRTConfig(max_iters=15, time_limit_s=5)).plan(
+        kin.rest_qpos, torch.tensor([0.6, 0.0, 0.4])
+    )
     assert not res.success and res.path is None
 
 
@@ -75,7 +77,9 @@ def test_start_in_collision_policy():
     hand_block = CollisionWorld([Box((tcp + torch.tensor([0, 0, 0.08])).tolist(), (0.03, 0.03, 0.03))])
     cc = CollisionChecker(kin, hand_block)
     assert cc.in_collision(kin.rest_qpos)
-    strict = JTRRTPlanner(cc, JTRRTConfig(allow_start_in_collision=False)).plan(kin.rest_qpos, tcp + torch.tensor([0.0, 0.2, 0.0]))
+    strict = JTRRTPlanner(cc, JTRRTConfig(allow_start_in_collision=False)).plan(
+        kin.rest_qpos, tcp + torch.tensor([0.0, 0.2, 0.0])
+    )
     assert not strict.success and strict.reason == "start_in_collision"
     escape = JTRRTPlanner(cc, JTRRTConfig(time_limit_s=20)).plan(kin.rest_qpos, tcp + torch.tensor([0.0, 0.25, 0.0]))
     assert escape.success
@@ -91,7 +95,9 @@ def test_oriented_goal_reached():
     T = kin.tcp_pose(q_goal)
     from topovla_ms.planning.kinematics import matrix_to_quat, rotation_error
 
-    res = JTRRTPlanner(cc, JTRRTConfig(seed=1, time_limit_s=20)).plan(kin.rest_qpos, T[:3, 3], matrix_to_quat(T[:3, :3]))
+    res = JTRRTPlanner(cc, JTRRTConfig(seed=1, time_limit_s=20)).plan(
+        kin.rest_qpos, T[:3, 3], matrix_to_quat(T[:3, :3])
+    )
     assert res.success
     Te = kin.tcp_pose(res.path[-1])
     assert (Te[:3, 3] - T[:3, 3]).norm() <= 0.01 + 1e-6

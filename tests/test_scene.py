@@ -135,6 +135,7 @@ def test_texture_dr_paints_patterns_reproducibly_and_keeps_physics():
     flat = _make(domain_randomization=DomainRandomizationConfig(enabled=True, texture_prob=0.0))
     tex = _make(domain_randomization=DomainRandomizationConfig(enabled=True, texture_prob=1.0))
     try:
+
         def look(env, seed):
             env.reset(seed=seed)
             return env.unwrapped.render_scene_rgb()[0].float()
@@ -162,10 +163,16 @@ def test_texture_patterns_and_config_checks():
         p = pattern(np.random.default_rng(0), 32, kind)
         assert p.shape == (32, 32) and p.dtype == np.float32
         assert p.min() >= 0.0 and p.max() <= 1.0 and p.std() > 0.05, kind
-    img = textured_rgba(np.random.default_rng(1), np.array([0.2, 0.4, 0.6, 1.0], np.float32), 16, TEXTURE_KINDS, (0.5, 0.5))
+    img = textured_rgba(
+        np.random.default_rng(1), np.array([0.2, 0.4, 0.6, 1.0], np.float32), 16, TEXTURE_KINDS, (0.5, 0.5)
+    )
     assert img.shape == (16, 16, 4) and img.dtype == np.uint8 and (img[..., 3] == 255).all()
-    np.testing.assert_array_equal(img, textured_rgba(np.random.default_rng(1), np.array([0.2, 0.4, 0.6, 1.0], np.float32),
-                                                     16, TEXTURE_KINDS, (0.5, 0.5)))
+    np.testing.assert_array_equal(
+        img,
+        textured_rgba(
+            np.random.default_rng(1), np.array([0.2, 0.4, 0.6, 1.0], np.float32), 16, TEXTURE_KINDS, (0.5, 0.5)
+        ),
+    )
     with pytest.raises(ValueError, match="unknown texture kind"):
         pattern(np.random.default_rng(0), 8, "marble")
     with pytest.raises(ValueError, match="texture_prob"):
@@ -194,8 +201,10 @@ def test_camera_projection_hits_the_object(dr):
         cam.capture()
         seg = cam.get_obs(rgb=False, depth=False, segmentation=True, position=False)["segmentation"][0, ..., 0]
         assert seg.shape == (120, 160)
-        for actor, point in ((u.box, u.box.pose.p[0]),
-                             (u.racks[int(u.rack_index[0])], torch.stack([u.gate_x[0], torch.tensor(0.0), u.rack_height[0]]))):
+        for actor, point in (
+            (u.box, u.box.pose.p[0]),
+            (u.racks[int(u.rack_index[0])], torch.stack([u.gate_x[0], torch.tensor(0.0), u.rack_height[0]])),
+        ):
             px = _project(params, point)
             col, row = int(px[0].round()), int(px[1].round())
             assert 0 <= col < 160 and 0 <= row < 120

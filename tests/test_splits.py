@@ -18,8 +18,15 @@ PRESETS = sorted([*ROOT.glob("configs/pipeline/*.yaml"), ROOT / "configs/quickst
 
 def test_declared_ranges_are_pairwise_disjoint():
     ranges = splits.all_ranges()
-    assert {"evaluate/val", "evaluate/test", "eval_vlm/val", "eval_vlm/test", "collect", "augment",
-            "hv_configurations"} <= {r[0] for r in ranges}
+    assert {
+        "evaluate/val",
+        "evaluate/test",
+        "eval_vlm/val",
+        "eval_vlm/test",
+        "collect",
+        "augment",
+        "hv_configurations",
+    } <= {r[0] for r in ranges}
     for (a, lo1, hi1), (b, lo2, hi2) in itertools.combinations(ranges, 2):
         assert hi1 <= lo2 or hi2 <= lo1, f"{a} [{lo1}, {hi1}) overlaps {b} [{lo2}, {hi2})"
     # every pipeline seed's training blocks fit their block and never meet another pipeline seed's
@@ -70,7 +77,9 @@ def test_shipped_presets_stay_in_their_blocks_for_every_pipeline_seed(path):
             for name, over in (s.get("sets") or {}).items():
                 first = splits.first_seed("eval_vlm", split, name)
                 assert over.get("configurations", 100) <= splits.VLM_SET_WIDTH
-                _in_block(f"{path} eval_vlm {name}", first, first + over.get("configurations", 100), splits.EVAL_VLM[split])
+                _in_block(
+                    f"{path} eval_vlm {name}", first, first + over.get("configurations", 100), splits.EVAL_VLM[split]
+                )
     for stage, blocks in seen.items():  # pipeline seeds never share an episode or configuration
         for (lo1, hi1), (lo2, hi2) in itertools.combinations(blocks, 2):
             assert hi1 <= lo2 or hi2 <= lo1, (path, stage, blocks)
@@ -81,7 +90,9 @@ def test_reported_presets_run_on_the_test_split():
         cfg = resolve_config(ROOT / f"configs/pipeline/{task}.yaml", base_dir=ROOT)
         assert cfg["evaluate"]["split"] == "test" and cfg["eval_vlm"]["split"] == "test"
         assert "seed" not in cfg["evaluate"] and cfg["evaluate"]["trials"] >= 50
-        assert {"base", "peek", "peek-train", "ours", "ours-noprompt", "ours-gt", "oracle"} == set(cfg["evaluate"]["methods"])
+        assert {"base", "peek", "peek-train", "ours", "ours-noprompt", "ours-gt", "oracle"} == set(
+            cfg["evaluate"]["methods"]
+        )
         # one VLA recipe per preset: every VLA training reads the same preset file
         vla = {cfg[n]["policy"] for n in ("train_base", "train_vla", "train_peek_vla", "train_peek_vla_dtrain")}
         assert vla == {"native_vla"}
@@ -91,7 +102,9 @@ def test_reported_presets_run_on_the_test_split():
     assert box["evaluate"]["mismatch_prob"] == 0.5 and "near_post" in box["eval_vlm"]["sets"]
 
 
-@pytest.mark.parametrize("path", sorted(p.name for p in (ROOT / "configs/pipeline").glob("*.yaml")) + ["quickstart", "tiny"])
+@pytest.mark.parametrize(
+    "path", sorted(p.name for p in (ROOT / "configs/pipeline").glob("*.yaml")) + ["quickstart", "tiny"]
+)
 def test_every_shipped_pipeline_config_passes_the_pre_run_check(path):
     """The check a run makes before any stage starts, on every shipped config and pipeline seed: a preset
     naming a method or key the code does not know fails here, not after an hour of collection."""

@@ -23,8 +23,10 @@ def _make(calls, fail_on=None):
 
 def _stages(calls, episodes=3, steps=10, fail_on=None):
     collect, train = _make(calls, fail_on)
-    return [Stage("collect", collect, {"episodes": episodes}),
-            Stage("train", train, {"steps": steps}, deps=["collect"])]
+    return [
+        Stage("collect", collect, {"episodes": episodes}),
+        Stage("train", train, {"steps": steps}, deps=["collect"]),
+    ]
 
 
 def test_caching_skips_done_stages_and_config_change_reruns_downstream(tmp_path):
@@ -85,9 +87,11 @@ def _meet(section, inputs, out):
 
 
 def test_parallel_jobs_run_independent_stages_concurrently(tmp_path):
-    stages = [Stage("a", _first, {}),
-              Stage("b1", _meet, {"me": "b1", "other": "b2"}, deps=["a"]),
-              Stage("b2", _meet, {"me": "b2", "other": "b1"}, deps=["a"])]
+    stages = [
+        Stage("a", _first, {}),
+        Stage("b1", _meet, {"me": "b1", "other": "b2"}, deps=["a"]),
+        Stage("b2", _meet, {"me": "b2", "other": "b1"}, deps=["a"]),
+    ]
     outs = run_stages(stages, tmp_path, jobs=2, log=lambda m: None)
     assert [o.name for o in outs] == ["a", "b1", "b2"]
     assert (tmp_path / "b1" / "v.txt").read_text() == "ba" and (tmp_path / "b2" / "v.txt").read_text() == "ba"

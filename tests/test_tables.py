@@ -22,19 +22,45 @@ def _write_seed(root, task, k, successes: dict[str, int], split="test", mismatch
         for i in range(10):
             mm = mismatched and i % 2 == 0
             # successes fill the nominal starts first, then the mismatched ones
-            order = [j for j in range(10) if not (mismatched and j % 2 == 0)] + [j for j in range(10) if mismatched and j % 2 == 0]
-            trials.append(TrialResult(method, task, first + i, success=i in order[:s], mismatched_start=mm,
-                                      reached_h_star=(not mm) or method == "ours", length=50))
+            order = [j for j in range(10) if not (mismatched and j % 2 == 0)] + [
+                j for j in range(10) if mismatched and j % 2 == 0
+            ]
+            trials.append(
+                TrialResult(
+                    method,
+                    task,
+                    first + i,
+                    success=i in order[:s],
+                    mismatched_start=mm,
+                    reached_h_star=(not mm) or method == "ours",
+                    length=50,
+                )
+            )
     meta = splits.describe("evaluate", split, first, 10)
     write_report(trials, root / task / f"seed{k}", meta=meta)
 
 
 def _table2(root, task, k, correct: int, class1_correct: int):
-    table = {"split": "test", "task": task, "label": "extended recipe: D_train + simulator-labelled configurations",
-             "sets": {"reset": {"hv": {"correct": correct, "n": 20, "per_class": {
-                 "0": {"correct": correct - class1_correct, "n": 10}, "1": {"correct": class1_correct, "n": 10}}}},
-                      "near_post": {"hv": {"correct": 5, "n": 10, "per_class": {
-                          "0": {"correct": 5, "n": 5}, "1": {"correct": 0, "n": 5}}}}}}
+    table = {
+        "split": "test",
+        "task": task,
+        "label": "extended recipe: D_train + simulator-labelled configurations",
+        "sets": {
+            "reset": {
+                "hv": {
+                    "correct": correct,
+                    "n": 20,
+                    "per_class": {
+                        "0": {"correct": correct - class1_correct, "n": 10},
+                        "1": {"correct": class1_correct, "n": 10},
+                    },
+                }
+            },
+            "near_post": {
+                "hv": {"correct": 5, "n": 10, "per_class": {"0": {"correct": 5, "n": 5}, "1": {"correct": 0, "n": 5}}}
+            },
+        },
+    }
     (root / task / f"seed{k}" / "table2.json").write_text(json.dumps(table))
 
 

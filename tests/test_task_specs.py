@@ -59,7 +59,7 @@ def test_no_task_names_in_the_stage_modules():
         src = (ROOT / "topovla_ms" / mod).read_text()
         assert not compare.search(src), f"{mod}: {compare.search(src).group(0)}"
         assert not env_ids.search(src), f"{mod}: {env_ids.search(src).group(0)}"
-        assert "TASK_DEFAULTS" not in src and "mismatch_prob\" in inspect" not in src
+        assert "TASK_DEFAULTS" not in src and 'mismatch_prob" in inspect' not in src
 
 
 class _FakeBoxEnv:
@@ -104,7 +104,9 @@ def test_env_from_the_one_factory_answers_every_planning_hook(name):
     from topovla_ms.planning.kinematics import PandaKinematics
 
     spec = task_spec(name)
-    env = tasks.make_env(name, num_envs=1, obs_mode="none", sim_backend="physx_cpu", image_size=(32, 32), mismatch_prob=0.5)
+    env = tasks.make_env(
+        name, num_envs=1, obs_mode="none", sim_backend="physx_cpu", image_size=(32, 32), mismatch_prob=0.5
+    )
     try:
         assert env.action_space.shape == (14,)  # flat [left(7), right(7)]
         if spec.mismatched_starts:
@@ -135,6 +137,7 @@ def test_env_from_the_one_factory_answers_every_planning_hook(name):
 def fourth_task(monkeypatch):
     """Register tests/_fourth_task.py's task by its one registry line (undone after the test)."""
     import _fourth_task as mod
+
     monkeypatch.setitem(tasks._REGISTRY, mod.NAME, (mod.ENV_ID, "_fourth_task"))
     monkeypatch.setitem(tasks.TASKS, mod.NAME, mod.ENV_ID)
     return mod
@@ -152,8 +155,17 @@ def test_a_fourth_task_runs_collect_planning_hooks_and_an_evaluation_trial(fourt
     name = fourth_task.NAME
     spec = task_spec(name)
     assert spec is fourth_task.SPEC and spec.active_arm == 0
-    s = collect(CollectConfig(task=name, out=str(tmp_path / "d"), episodes=1, image_size=(32, 32), max_steps=5,
-                              keep_failed=True, progress=False))
+    s = collect(
+        CollectConfig(
+            task=name,
+            out=str(tmp_path / "d"),
+            episodes=1,
+            image_size=(32, 32),
+            max_steps=5,
+            keep_failed=True,
+            progress=False,
+        )
+    )
     ep = read_episode(tmp_path / "d" / "ep_000000.h5")
     assert s.attempted == 1 and ep.env_id == fourth_task.ENV_ID and ep.actions.shape == (5, 14)
 
@@ -170,8 +182,12 @@ def test_a_fourth_task_runs_collect_planning_hooks_and_an_evaluation_trial(fourt
     finally:
         env.close()
 
-    res = evaluate(EvalConfig(task=name, trials=1, seed=7, max_steps=5, image_size=32, videos=0),
-                   [MethodSpec("oracle")], tmp_path / "eval", progress=False)
+    res = evaluate(
+        EvalConfig(task=name, trials=1, seed=7, max_steps=5, image_size=32, videos=0),
+        [MethodSpec("oracle")],
+        tmp_path / "eval",
+        progress=False,
+    )
     from topovla_ms.report import load_trials
 
     (trial,) = load_trials(res["json"])

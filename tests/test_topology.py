@@ -288,8 +288,12 @@ def test_hv_signature_nan_env_is_invalid_and_others_unaffected():
 
 @pytest.mark.parametrize(
     "a_shape,b_shape,match",
-    [((8, 2), (8, 3), r"\[\.\.\., N, 3\]"), ((2, 3), (8, 3), "at least 3 points"),
-     ((2, 8, 3), (3, 8, 3), "broadcast"), ((3,), (8, 3), r"\[\.\.\., N, 3\]")],
+    [
+        ((8, 2), (8, 3), r"\[\.\.\., N, 3\]"),
+        ((2, 3), (8, 3), "at least 3 points"),
+        ((2, 8, 3), (3, 8, 3), "broadcast"),
+        ((3,), (8, 3), r"\[\.\.\., N, 3\]"),
+    ],
 )
 def test_bad_shapes_raise_clear_errors(a_shape, b_shape, match):
     with pytest.raises(ValueError, match=match):
@@ -367,8 +371,7 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch):
 def test_virtual_loop_derives_traversal_from_pairings():
     loop = VirtualLoop(
         paths=("left_arm", "box", "right_arm"),
-        pairings=(("left_arm:end", "box:start"), ("box:end", "right_arm:end"),
-                  ("right_arm:start", "left_arm:start")),
+        pairings=(("left_arm:end", "box:start"), ("box:end", "right_arm:end"), ("right_arm:start", "left_arm:start")),
     )
     assert loop.traversal == (("left_arm", False), ("box", False), ("right_arm", True))
     left = torch.tensor([[[0.0, 1, 0], [0, 1, 1]]])
@@ -380,8 +383,10 @@ def test_virtual_loop_derives_traversal_from_pairings():
     # the same loop written as an explicit chain
     assert VirtualLoop.chain(["left_arm", "box", ("right_arm", True)]).traversal == loop.traversal
     # the pairing order and the side a pair is written from do not matter
-    again = VirtualLoop(paths=("box", "left_arm", "right_arm"), pairings=(
-        ("left_arm:start", "right_arm:start"), ("right_arm:end", "box:end"), ("box:start", "left_arm:end")))
+    again = VirtualLoop(
+        paths=("box", "left_arm", "right_arm"),
+        pairings=(("left_arm:start", "right_arm:start"), ("right_arm:end", "box:end"), ("box:start", "left_arm:end")),
+    )
     assert again.traversal == (("box", False), ("right_arm", True), ("left_arm", False))
     assert torch.equal(again.assemble({"left_arm": left, "box": box, "right_arm": right}).roll(2, 1), pts)
 
@@ -434,6 +439,7 @@ def test_virtual_edge_changes_hv_when_routed_around_a_post():
     rack = torch.tensor([[0, -0.3, 0.0], [0, 0.3, 0.0], [0, 0.3, 0.6], [0, -0.3, 0.6]], dtype=F64)
     loop = VirtualLoop(paths=("arm", "box"), pairings=(("arm:end", "box:start"), ("box:end", "arm:start")))
     box = torch.tensor([[0.3, 0.0, 0.3], [0.5, 0.0, 0.3]], dtype=F64)  # handle-to-handle, x > 0 side
+
     def arm(*pts):  # base, then the given link points, the last one being the gripper
         return torch.tensor([[0.6, 0.0, 0.0], *pts], dtype=F64)
 
@@ -497,7 +503,9 @@ def test_small_input_path_matches_eager_kernels():
         assert torch.allclose(d2_t, d2_n, atol=1e-12, rtol=0, equal_nan=True)
     a, b = _hopf(12)
     assert linking_number(a.float(), b.float(), accurate=False).dtype == torch.float32
-    assert min_segment_distance(a, b).item() == pytest.approx(min_segment_distance(a, b, backend="eager").item(), abs=1e-12)
+    assert min_segment_distance(a, b).item() == pytest.approx(
+        min_segment_distance(a, b, backend="eager").item(), abs=1e-12
+    )
     inf = a.clone()
     inf[0, 0] = float("inf")
     with warnings.catch_warnings():

@@ -36,8 +36,9 @@ class NoisyRegressor(nn.Module):
 
 
 def cfg(tmp_path: Path, name: str = "run", **kw) -> TrainConfig:
-    base = dict(output_dir=str(tmp_path / name), steps=12, lr=1e-2, warmup_steps=3, log_every=2, progress=False,
-                plot=False)
+    base = dict(
+        output_dir=str(tmp_path / name), steps=12, lr=1e-2, warmup_steps=3, log_every=2, progress=False, plot=False
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -158,8 +159,12 @@ def test_eval_hook_pruning_and_plot(tmp_path):
         calls.append(step)
         return {"score": float(step)}
 
-    res = train(NoisyRegressor(), [data], cfg(tmp_path, steps=9, eval_every=3, save_every=3, keep_last=2, plot=True),
-                eval_fn=eval_fn)
+    res = train(
+        NoisyRegressor(),
+        [data],
+        cfg(tmp_path, steps=9, eval_every=3, save_every=3, keep_last=2, plot=True),
+        eval_fn=eval_fn,
+    )
     assert calls == [3, 6, 9]
     ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("step_*"))
     assert ckpts == ["step_0000006", "step_0000009"]
@@ -184,13 +189,17 @@ def test_bad_data_and_divergence_are_errors(tmp_path):
 def _ddp_worker(rank, world, out, port):
     import os
 
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = NoisyRegressor()
-    train(model, RepeatSampler(synthetic_examples(8), 2, seed=rank), TrainConfig(
-        output_dir=out, steps=4, batch_size=4, warmup_steps=1, progress=False, plot=False, log_every=1))
+    train(
+        model,
+        RepeatSampler(synthetic_examples(8), 2, seed=rank),
+        TrainConfig(output_dir=out, steps=4, batch_size=4, warmup_steps=1, progress=False, plot=False, log_every=1),
+    )
     torch.save(model.state_dict(), f"{out}/rank{rank}.pt")
     import torch.distributed as dist
 

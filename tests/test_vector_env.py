@@ -25,13 +25,29 @@ def ckpts(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpts")
     torch.manual_seed(0)
     instructions = [TopoBoxPickupEnv.instruction]
-    vla = NativeVLA(NativeVLAConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2,
-                                    context_depth=1, expert_depth=1, num_inference_steps=2))
+    vla = NativeVLA(
+        NativeVLAConfig(
+            image_size=IMAGE,
+            encoder_channels=(16, 32),
+            dim=32,
+            heads=2,
+            context_depth=1,
+            expert_depth=1,
+            num_inference_steps=2,
+        )
+    )
     vla.save_pretrained(root / "vla")
-    Processor(IMAGE, instructions, state_stats=NormStats(torch.zeros(32), torch.ones(32)),
-              action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3))).save_pretrained(root / "vla")
-    vlm = NativeVLM(NativeVLMConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1,
-                                    waypoint_depth=1, max_waypoints=4))
+    Processor(
+        IMAGE,
+        instructions,
+        state_stats=NormStats(torch.zeros(32), torch.ones(32)),
+        action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3)),
+    ).save_pretrained(root / "vla")
+    vlm = NativeVLM(
+        NativeVLMConfig(
+            image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1, waypoint_depth=1, max_waypoints=4
+        )
+    )
     vlm.save_pretrained(root / "vlm")
     Processor(IMAGE, instructions).save_pretrained(root / "vlm")
     return {"vla": str(root / "vla"), "vlm": str(root / "vlm")}
@@ -42,8 +58,17 @@ def test_cpu_vector_env_evaluates_real_trials(ckpts, tmp_path):
     from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
     from topovla_ms.vector_env import CPUVectorTaskEnv
 
-    cfg = EvalConfig(task="box_pickup", trials=2, seed=7, max_steps=10, image_size=IMAGE, videos=0,
-                     num_envs=2, sim_backend="physx_cpu", mismatch_prob=0.5)
+    cfg = EvalConfig(
+        task="box_pickup",
+        trials=2,
+        seed=7,
+        max_steps=10,
+        image_size=IMAGE,
+        videos=0,
+        num_envs=2,
+        sim_backend="physx_cpu",
+        mismatch_prob=0.5,
+    )
     # the batch's starts are the seeded single-env starts, state for state
     single = ev.make_env(EvalConfig(task="box_pickup", max_steps=10, image_size=IMAGE, mismatch_prob=0.5))
     want_state, want_hv = [], []
@@ -85,5 +110,9 @@ def test_cpu_vector_env_config_checks():
     with pytest.raises(ValueError, match="use workers=1"):
         EvalConfig(task="box_pickup", num_envs=2, workers=2, sim_backend="physx_cpu")
     with pytest.raises(ValueError, match="oracle reads the simulator"):
-        evaluate(EvalConfig(task="box_pickup", trials=1, num_envs=2, sim_backend="physx_cpu"), [MethodSpec("oracle")],
-                 "/nonexistent/never-written", progress=False)
+        evaluate(
+            EvalConfig(task="box_pickup", trials=1, num_envs=2, sim_backend="physx_cpu"),
+            [MethodSpec("oracle")],
+            "/nonexistent/never-written",
+            progress=False,
+        )

@@ -172,6 +172,7 @@ def test_bad_checkpoints_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="corrupt"):
         load_weights_into = NativeVLA(tiny_config(dim=32))
         from topovla_ms.learners.checkpoint import load_weights
+
         load_weights(load_weights_into, tmp_path / "ck")
 
 
@@ -211,8 +212,13 @@ def test_cli_train_resume_and_fine_tune_on_lerobot(tmp_path):
     real = tmp_path / "real_lerobot"
     export_lerobot(data, real, LeRobotExportConfig(image_size=(32, 32)))
     tuned = tmp_path / "tuned"
-    assert main(["train-vla", "--lerobot", str(real), "--init-from", str(out), "--output", str(tuned),
-                 "--steps", "2"] + sets) == 0
+    assert (
+        main(
+            ["train-vla", "--lerobot", str(real), "--init-from", str(out), "--output", str(tuned), "--steps", "2"]
+            + sets
+        )
+        == 0
+    )
     a = json.loads((out / "checkpoints" / "step_0000004" / "processor.json").read_text())
     b = json.loads((tuned / "checkpoints" / "step_0000002" / "processor.json").read_text())
     assert a["action_stats"] == b["action_stats"]  # fine-tuning keeps the checkpoint's normalisation
@@ -244,4 +250,3 @@ def test_cli_trains_the_peek_baseline_vla(tmp_path):
     assert main(["train-vla", "--data", str(data), "--output", str(tmp_path / "peek"), "--steps", "2"] + sets) == 0
     saved = json.loads((tmp_path / "peek" / "checkpoints" / "step_0000002" / "train_config.json").read_text())
     assert saved["data"]["prompts"] == "peek"
-

@@ -28,7 +28,7 @@ def test_random_shift_moves_whole_images_by_at_most_pad_pixels_and_is_seeded():
     assert torch.equal(random_shift(img, 0), img)
     moved = set()
     for k in range(16):
-        (y, x), = torch.nonzero(a[k, 0]).tolist()  # still exactly one bright pixel: a translation, no blur
+        ((y, x),) = torch.nonzero(a[k, 0]).tolist()  # still exactly one bright pixel: a translation, no blur
         assert abs(y - 6) <= 2 and abs(x - 5) <= 2 and a[k].sum() == 1
         moved.add((y - 6, x - 5))
     assert len(moved) > 3  # offsets differ between the images of a batch
@@ -41,8 +41,7 @@ def test_image_shift_applies_in_training_only():
     c = dict(image_size=32, encoder_channels=(16, 32), dim=64, heads=4, context_depth=1, expert_depth=1)
     shifted, plain = NativeVLA(NativeVLAConfig(**c, image_shift=3)), NativeVLA(NativeVLAConfig(**c))
     plain.load_state_dict(shifted.state_dict())
-    batch = {"image": torch.rand(4, 3, 32, 32), "state": torch.randn(4, 32),
-             "text_ids": torch.randint(1, 100, (4, 24))}
+    batch = {"image": torch.rand(4, 3, 32, 32), "state": torch.randn(4, 32), "text_ids": torch.randint(1, 100, (4, 24))}
     shifted.eval(), plain.eval()
     ctx_a, _ = shifted.encode_context(batch)
     ctx_b, _ = plain.encode_context(batch)

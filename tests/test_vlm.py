@@ -144,8 +144,15 @@ def test_real_hv_labels_are_validated(tmp_path):
 
     folder, f = _real_label_folder(tmp_path, [("a.png", 1), ("b.png", 0)])
     ins: list[str] = []
-    td = load_hv_labels(folder, f, image_size=32, instructions=ins, hv_values=(-1, 0, 1, 2),
-                        default_instruction="pick up the box", default_h_star=0)
+    td = load_hv_labels(
+        folder,
+        f,
+        image_size=32,
+        instructions=ins,
+        hv_values=(-1, 0, 1, 2),
+        default_instruction="pick up the box",
+        default_h_star=0,
+    )
     assert td["rgb"].shape == (2, 32, 32, 3) and td["hv"].tolist() == [1, 0] and not td["has_waypoints"].any()
     assert ins == ["pick up the box"]
     folder, f = _real_label_folder(tmp_path, [("a.png", 7)], fmt="jsonl")
@@ -158,7 +165,9 @@ def test_real_hv_labels_are_validated(tmp_path):
         load_hv_labels(folder, tmp_path / "nope.csv", image_size=32, instructions=[], hv_values=(0,))
     (tmp_path / "bad.csv").write_text("image,hv\na.png,one\n")
     with pytest.raises(ValueError, match="not an integer"):
-        load_hv_labels(folder, tmp_path / "bad.csv", image_size=32, instructions=[], hv_values=(0,), default_instruction="x")
+        load_hv_labels(
+            folder, tmp_path / "bad.csv", image_size=32, instructions=[], hv_values=(0,), default_instruction="x"
+        )
 
 
 def test_cli_train_with_validation_and_real_labels(tmp_path):
@@ -172,11 +181,40 @@ def test_cli_train_with_validation_and_real_labels(tmp_path):
     val = write_dataset(tmp_path / "val", episodes=2, seed=10)
     folder, labels = _real_label_folder(tmp_path, [(f"r{i}.png", i % 2) for i in range(4)])
     out = tmp_path / "vlm"
-    sets = sum((["--set", s] for s in TINY_VLM + ["train.eval_every=2", "data.real_labels.share=0.25",
-                                                  "data.real_labels.instruction=pick up the box",
-                                                  "data.real_labels.h_star=0"]), [])
-    assert main(["train-vlm", "--data", str(data), "--val", str(val), "--real-images", str(folder),
-                 "--real-labels", str(labels), "--output", str(out), "--steps", "3"] + sets) == 0
+    sets = sum(
+        (
+            ["--set", s]
+            for s in TINY_VLM
+            + [
+                "train.eval_every=2",
+                "data.real_labels.share=0.25",
+                "data.real_labels.instruction=pick up the box",
+                "data.real_labels.h_star=0",
+            ]
+        ),
+        [],
+    )
+    assert (
+        main(
+            [
+                "train-vlm",
+                "--data",
+                str(data),
+                "--val",
+                str(val),
+                "--real-images",
+                str(folder),
+                "--real-labels",
+                str(labels),
+                "--output",
+                str(out),
+                "--steps",
+                "3",
+            ]
+            + sets
+        )
+        == 0
+    )
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     evals = [r for r in rows if "eval/hv_acc" in r]
     assert [r["step"] for r in evals] == [2, 3] and 0 <= evals[-1]["eval/hv_acc"] <= 1
@@ -208,9 +246,17 @@ def test_simulator_labelled_hv_frames_mix_in_as_hv_only_rows(tmp_path):
     assert rows.batch_size[0] == len(frames) and rows["rgb"].shape[1:] == (32, 32, 3)
     assert rows["hv"].tolist() == [f.hv for f in frames] and not rows["has_waypoints"].any()
     folder, labels = _real_label_folder(tmp_path, [(f"r{i}.png", i % 2) for i in range(4)])
-    section = {"dirs": [str(data)], "hv_frames": {"dirs": [str(labelled)], "share": 0.5},
-               "real_labels": {"folder": str(folder), "labels": str(labels), "share": 0.25,
-                               "instruction": "pick up the box", "h_star": 0}}
+    section = {
+        "dirs": [str(data)],
+        "hv_frames": {"dirs": [str(labelled)], "share": 0.5},
+        "real_labels": {
+            "folder": str(folder),
+            "labels": str(labels),
+            "share": 0.25,
+            "instruction": "pick up the box",
+            "h_star": 0,
+        },
+    }
     sampler, _, _, described = build_vlm_data(cfg, section, batch_size=8, seed=0)
     b = sampler.sample()
     assert b.batch_size[0] == 8 and int((~b["has_waypoints"]).sum()) == 2 + 4  # real 25 % + hv frames 50 %
@@ -254,7 +300,6 @@ def test_unknown_or_unsupported_data_settings_are_errors():
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "balance": "rgb"}})
 
 
-
 def _with_peek_labels(data):
     from topovla_ms.peek import PeekPrompt, pack_peek
 
@@ -274,8 +319,17 @@ def test_peek_vlm_overfits_paths_and_masks_and_round_trips(tmp_path):
 
     data, prompts = _with_peek_labels(synthetic_examples(6))
     torch.manual_seed(0)
-    cfg = NativePeekVLMConfig(image_size=32, encoder_channels=(16, 32), dim=64, heads=4, depth=2, waypoint_depth=1,
-                              max_paths=2, max_path_points=8, max_mask_points=8)
+    cfg = NativePeekVLMConfig(
+        image_size=32,
+        encoder_channels=(16, 32),
+        dim=64,
+        heads=4,
+        depth=2,
+        waypoint_depth=1,
+        max_paths=2,
+        max_path_points=8,
+        max_mask_points=8,
+    )
     model = NativePeekVLM(cfg)
     res = train(model, [data], quiet(tmp_path, steps=300), processor=Processor(32, INSTRUCTIONS))
     policy = load_policy(res.checkpoint, kind="vlm")

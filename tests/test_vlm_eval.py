@@ -100,7 +100,9 @@ def test_perfect_scripted_vlm_scores_one_and_zero_pixels(synthetic_dirs, tmp_pat
     for mode in ("gt_hv", "chained"):
         w = res["waypoints"][mode]
         assert w["measured"] == len(labelled) == w["frames_with_waypoints"] and w["empty_mismatch"] == 0
-        assert w["error_px_mean"] == pytest.approx(2.0, abs=1e-3) and w["error_px_median"] == pytest.approx(2.0, abs=1e-3)
+        assert w["error_px_mean"] == pytest.approx(2.0, abs=1e-3) and w["error_px_median"] == pytest.approx(
+            2.0, abs=1e-3
+        )
         assert w["prompt_kind"]["accuracy"] == pytest.approx(kind_acc) and w["prompt_kind"]["n"] == len(frames)
     saved = json.loads((tmp_path / "out" / "vlm_eval.json").read_text())
     assert saved["hv"]["n"] == len(valid)
@@ -154,26 +156,74 @@ def test_cli_and_bad_inputs(synthetic_dirs, tmp_path):
     DatasetWriter(tmp_path / "empty", {"x": 1})
     with pytest.raises(ValueError, match="no stored episodes"):
         evaluate_vlm(LookupVLM(synthetic_dirs), [tmp_path / "empty"])
-    assert main(["eval-vlm", "--vlm", str(tmp_path / "nope"), "--data", str(synthetic_dirs[0]),
-                 "--out", str(tmp_path / "o")]) == 2
+    assert (
+        main(
+            [
+                "eval-vlm",
+                "--vlm",
+                str(tmp_path / "nope"),
+                "--data",
+                str(synthetic_dirs[0]),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 2
+    )
     assert main(["eval-vlm", "--vlm", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     _tiny_vlm_checkpoint(tmp_path / "vlm", sorted({f.instruction for f in iter_frames(synthetic_dirs)}))
-    assert main(["eval-vlm", "--vlm", str(tmp_path / "vlm"), "--data", str(synthetic_dirs[0]),
-                 "--out", str(tmp_path / "o"), "--batch-size", "7"]) == 0
+    assert (
+        main(
+            [
+                "eval-vlm",
+                "--vlm",
+                str(tmp_path / "vlm"),
+                "--data",
+                str(synthetic_dirs[0]),
+                "--out",
+                str(tmp_path / "o"),
+                "--batch-size",
+                "7",
+            ]
+        )
+        == 0
+    )
     saved = json.loads((tmp_path / "o" / "vlm_eval.json").read_text())
     assert saved["frames"] == len(list(iter_frames(synthetic_dirs))) and saved["waypoints"]["chained"]["frames"] > 0
     assert (tmp_path / "o" / "vlm_eval.md").is_file() and (tmp_path / "o" / "confusion.png").is_file()
     assert "split" not in saved  # only --task configurations come from a split's block
     # a mislabelled split fails before any env is built (exit code 2, the CLI's error path)
     for bad in (["--split", "test", "--seed", "500000"], ["--seed", "2500000"]):
-        assert main(["eval-vlm", "--vlm", str(tmp_path / "vlm"), "--task", "box_pickup", "--configurations", "3",
-                     "--out", str(tmp_path / "bad"), *bad]) == 2
+        assert (
+            main(
+                [
+                    "eval-vlm",
+                    "--vlm",
+                    str(tmp_path / "vlm"),
+                    "--task",
+                    "box_pickup",
+                    "--configurations",
+                    "3",
+                    "--out",
+                    str(tmp_path / "bad"),
+                    *bad,
+                ]
+            )
+            == 2
+        )
     assert not (tmp_path / "bad" / "configs").exists()
 
 
-@pytest.mark.parametrize("preset", ["configs/quickstart.yaml", "configs/pipeline/cable_threading.yaml",
-                                    "configs/pipeline/paper_box_pickup.yaml", "configs/pipeline/box_pickup.yaml",
-                                    "configs/pipeline/rope_pulling.yaml"])
+@pytest.mark.parametrize(
+    "preset",
+    [
+        "configs/quickstart.yaml",
+        "configs/pipeline/cable_threading.yaml",
+        "configs/pipeline/paper_box_pickup.yaml",
+        "configs/pipeline/box_pickup.yaml",
+        "configs/pipeline/rope_pulling.yaml",
+    ],
+)
 def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     from pathlib import Path
 
@@ -189,8 +239,9 @@ def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     sec = {k: v for k, v in stage.section.items() if k not in ("task", "split", "sets", "data", "batch_size")}
     set_plan(cfg["task"], sec, stage.section.get("sets"))  # unknown sets / keys fail here, not after training
     # the pi_base rollout set reads pi_base as well
-    assert list(stage.deps) == (["train_base", "train_vlm"] if "rollout" in (stage.section.get("sets") or {})
-                                else ["train_vlm"])
+    assert list(stage.deps) == (
+        ["train_base", "train_vlm"] if "rollout" in (stage.section.get("sets") or {}) else ["train_vlm"]
+    )
 
 
 class _FakeEnv:
@@ -205,8 +256,14 @@ class _FakeEnv:
 def test_mismatch_prob_on_a_task_without_mismatched_starts_is_an_error(tmp_path):
     env = _FakeEnv()
     with pytest.raises(ValueError, match="no mismatched-start option"):
-        sample_configurations("cable_threading", 2, mismatch_prob=0.5, out=tmp_path / "c",
-                              env_factory=lambda cfg: env, oracle_factory=lambda e: None)
+        sample_configurations(
+            "cable_threading",
+            2,
+            mismatch_prob=0.5,
+            out=tmp_path / "c",
+            env_factory=lambda cfg: env,
+            oracle_factory=lambda e: None,
+        )
     assert env.closed
     with pytest.raises(ValueError, match="mismatch_prob"):
         sample_configurations("box_pickup", 2, mismatch_prob=1.5, out=tmp_path / "d")
@@ -221,11 +278,17 @@ def _tiny_vlm_checkpoint(run_dir, instructions):
     from topovla_ms.learners.vlm.configuration_native import NativeVLMConfig
     from topovla_ms.learners.vlm.modeling_native import NativeVLM
 
-    model = NativeVLM(NativeVLMConfig(image_size=32, encoder_channels=(16, 32), dim=32, heads=2, depth=1,
-                                      waypoint_depth=1, max_waypoints=4))
-    return train(model, RepeatSampler(synthetic_examples(6), 4), TrainConfig(
-        output_dir=str(run_dir), steps=3, progress=False, plot=False, warmup_steps=1),
-        processor=Processor(32, INSTRUCTIONS + list(instructions)))  # examples index INSTRUCTIONS
+    model = NativeVLM(
+        NativeVLMConfig(
+            image_size=32, encoder_channels=(16, 32), dim=32, heads=2, depth=1, waypoint_depth=1, max_waypoints=4
+        )
+    )
+    return train(
+        model,
+        RepeatSampler(synthetic_examples(6), 4),
+        TrainConfig(output_dir=str(run_dir), steps=3, progress=False, plot=False, warmup_steps=1),
+        processor=Processor(32, INSTRUCTIONS + list(instructions)),
+    )  # examples index INSTRUCTIONS
 
 
 @pytest.mark.sim
@@ -240,8 +303,14 @@ def test_box_pickup_configurations_through_the_pipeline_stage(tmp_path):
     expect = [bool(np.random.default_rng(seed + i).random() < 0.5) for i in range(4)]
     assert True in expect and False in expect
     # mismatch_prob: the task's default, 0.5; a few small drive steps keep the start's signature
-    section = {"task": "box_pickup", "configurations": 4, "image_size": 48, "oracle_steps": 2, "random_steps": 2,
-               "random_scale": 0.1}
+    section = {
+        "task": "box_pickup",
+        "configurations": 4,
+        "image_size": 48,
+        "oracle_steps": 2,
+        "random_steps": 2,
+        "random_scale": 0.1,
+    }
     summary = _stage_eval_vlm(section, {"train_vlm": tmp_path / "vlm"}, tmp_path / "stage")
     assert summary["frames"] == 4 and 0.0 <= summary["hv_accuracy"] <= 1.0
     assert (tmp_path / "stage" / "vlm_eval.md").is_file() and (tmp_path / "stage" / "confusion.png").is_file()
@@ -258,11 +327,22 @@ def test_box_pickup_configurations_through_the_pipeline_stage(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config"]["kind"] == DATASET_KIND and manifest["config"]["mismatch_prob"] == 0.5
     # cached: the same call is a no-op (no env is built), a different setting is an error
-    sample_configurations("box_pickup", 4, seed, (48, 48), 0.5, out=out, oracle_steps=2, random_steps=2,
-                          random_scale=0.1, env_factory=lambda cfg: pytest.fail("rebuilt a cached folder"))
+    sample_configurations(
+        "box_pickup",
+        4,
+        seed,
+        (48, 48),
+        0.5,
+        out=out,
+        oracle_steps=2,
+        random_steps=2,
+        random_scale=0.1,
+        env_factory=lambda cfg: pytest.fail("rebuilt a cached folder"),
+    )
     with pytest.raises(ValueError, match="different config"):
-        sample_configurations("box_pickup", 4, seed, (48, 48), 1.0, out=out, oracle_steps=2, random_steps=2,
-                              random_scale=0.1)
+        sample_configurations(
+            "box_pickup", 4, seed, (48, 48), 1.0, out=out, oracle_steps=2, random_steps=2, random_scale=0.1
+        )
     res = evaluate_vlm(LookupVLM([out]), [out])
     assert list(res["tasks"]) == ["box_pickup"]
     assert res["frames"] == 4 and res["hv"]["accuracy"] == 1.0 and res["waypoints"] is None

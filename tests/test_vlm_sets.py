@@ -32,11 +32,24 @@ def _random_vla(path):
     from topovla_ms.tasks import TopoBoxPickupEnv
 
     torch.manual_seed(0)
-    vla = NativeVLA(NativeVLAConfig(image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, context_depth=1,
-                                    expert_depth=1, num_inference_steps=2))
+    vla = NativeVLA(
+        NativeVLAConfig(
+            image_size=IMAGE,
+            encoder_channels=(16, 32),
+            dim=32,
+            heads=2,
+            context_depth=1,
+            expert_depth=1,
+            num_inference_steps=2,
+        )
+    )
     vla.save_pretrained(path)
-    Processor(IMAGE, [TopoBoxPickupEnv.instruction], state_stats=NormStats(torch.zeros(32), torch.ones(32)),
-              action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3))).save_pretrained(path)
+    Processor(
+        IMAGE,
+        [TopoBoxPickupEnv.instruction],
+        state_stats=NormStats(torch.zeros(32), torch.ones(32)),
+        action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3)),
+    ).save_pretrained(path)
     return path
 
 
@@ -49,12 +62,21 @@ def _episodes(folder):
 @pytest.mark.slow
 def test_held_out_sets_sample_what_they_claim(tmp_path, one_thread):
     vla = _random_vla(tmp_path / "pi_base")
-    sets = {"oracle": {"configurations": 3, "image_size": IMAGE, "action_noise": 0.0, "oracle_steps": 0},
-            "near_post": {"configurations": 2, "image_size": IMAGE},
-            "dr": {"configurations": 1, "image_size": IMAGE},
-            "rollout": {"configurations": 1, "image_size": IMAGE, "max_steps": 12}}
-    table = run_sets(ZeroVLM(), "box_pickup", tmp_path / "t2", split="test",
-                     reset={"configurations": 2, "image_size": IMAGE}, sets=sets, policy=str(vla))
+    sets = {
+        "oracle": {"configurations": 3, "image_size": IMAGE, "action_noise": 0.0, "oracle_steps": 0},
+        "near_post": {"configurations": 2, "image_size": IMAGE},
+        "dr": {"configurations": 1, "image_size": IMAGE},
+        "rollout": {"configurations": 1, "image_size": IMAGE, "max_steps": 12},
+    }
+    table = run_sets(
+        ZeroVLM(),
+        "box_pickup",
+        tmp_path / "t2",
+        split="test",
+        reset={"configurations": 2, "image_size": IMAGE},
+        sets=sets,
+        policy=str(vla),
+    )
     assert table["split"] == "test" and list(table["sets"]) == ["reset", "oracle", "near_post", "dr", "rollout"]
     for name, r in table["sets"].items():
         first = splits.first_seed("eval_vlm", "test", name)
@@ -92,5 +114,10 @@ def test_held_out_sets_sample_what_they_claim(tmp_path, one_thread):
     with pytest.raises(ValueError, match="test"):
         run_sets(ZeroVLM(), "box_pickup", tmp_path / "bad", split="test", reset={"configurations": 1, "seed": 500_000})
     with pytest.raises(ValueError, match="overlap the test block"):
-        run_sets(ZeroVLM(), "box_pickup", tmp_path / "bad", split="val",
-                 reset={"configurations": 1, "seed": splits.EVAL_VLM["test"][0]})
+        run_sets(
+            ZeroVLM(),
+            "box_pickup",
+            tmp_path / "bad",
+            split="val",
+            reset={"configurations": 1, "seed": splits.EVAL_VLM["test"][0]},
+        )

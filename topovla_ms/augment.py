@@ -166,7 +166,9 @@ def restore(env, snap: Snapshot) -> dict:
     return env.unwrapped.restore_state(snap.state, snap.elapsed)
 
 
-def arm_contacts(env, arm: int, touch_ok: tuple[str, ...] = (), penetration_tol: float = 2e-3) -> list[tuple[str, str, float]]:
+def arm_contacts(
+    env, arm: int, touch_ok: tuple[str, ...] = (), penetration_tol: float = 2e-3
+) -> list[tuple[str, str, float]]:
     """Contacts of `arm`'s links with anything but the actors named in `touch_ok` (`TopoBimanualEnv.arm_contacts`)."""
     return env.unwrapped.arm_contacts(arm, touch_ok, penetration_tol)
 
@@ -212,7 +214,9 @@ class BasePolicy:
             from topovla_ms.policies import PolicyObservation
 
             u = env.unwrapped
-            obs = PolicyObservation(rgb=u.render_scene_rgb().cpu(), state=u.robot_state().float().cpu(), instruction=[u.instruction])
+            obs = PolicyObservation(
+                rgb=u.render_scene_rgb().cpu(), state=u.robot_state().float().cpu(), instruction=[u.instruction]
+            )
             self._chunk = list(self.vla.act(obs)[0])
         return self._chunk.pop(0)[None]
 
@@ -255,7 +259,11 @@ def candidate_targets(env, arm: int, cfg: AugmentConfig, gen: torch.Generator) -
 
     u = env.unwrapped
     tcp = u.ee_poses()[0, arm, :3].cpu()
-    n_rand = (cfg.num_candidates + 1) // 2 if cfg.num_random_candidates is None else min(cfg.num_random_candidates, cfg.num_candidates)
+    n_rand = (
+        (cfg.num_candidates + 1) // 2
+        if cfg.num_random_candidates is None
+        else min(cfg.num_random_candidates, cfg.num_candidates)
+    )
     out = [tcp + cfg.candidate_std * torch.randn(n_rand, 3, generator=gen)]
     n_hint = cfg.num_candidates - n_rand
     if n_hint > 0:
@@ -305,9 +313,14 @@ def correct_signature(env, cfg: AugmentConfig, x_tilde: Snapshot, h_star: int, g
     targets = candidate_targets(env, arm, cfg, gen)
     # Cheap screen before planning: a target with no collision-free IK solution (inside the rack or the
     # box, out of reach) would only burn the planner's time limit. The planner itself never uses these.
-    ik = solve_ik(kin, targets, None if quat is None else quat.expand(targets.shape[0], 4),
-                  q_init=q0.expand(targets.shape[0], 7), config=IKConfig(num_seeds=16, seed_noise=0.3, pos_tol=0.01),
-                  valid_fn=lambda q: checker.clearance(q) >= 0)
+    ik = solve_ik(
+        kin,
+        targets,
+        None if quat is None else quat.expand(targets.shape[0], 4),
+        q_init=q0.expand(targets.shape[0], 7),
+        config=IKConfig(num_seeds=16, seed_noise=0.3, pos_tol=0.01),
+        valid_fn=lambda q: checker.clearance(q) >= 0,
+    )
     for k, target in enumerate(targets):
         if not bool(ik.success[k]):
             continue
@@ -326,8 +339,9 @@ def correct_signature(env, cfg: AugmentConfig, x_tilde: Snapshot, h_star: int, g
 
         traj = time_parameterize(plan.path, kin, control_freq=float(u.control_freq), speed=0.2, max_ee_step=0.012)
         poses = matrix_to_pose7(kin.tcp_pose(traj))
-        res = track_tcp_trajectory(env, arm, poses, pos_tol=0.02, rot_tol=0.3, on_step=record,
-                                   stop=lambda info: bool(touched))
+        res = track_tcp_trajectory(
+            env, arm, poses, pos_tol=0.02, rot_tol=0.3, on_step=record, stop=lambda info: bool(touched)
+        )
         if res.info is None or touched or not _hv_ok(res.info, h_star):
             continue
         seg = Segment(actions, res.tcp_path, res.info)
@@ -347,7 +361,9 @@ def _subgoal_tracker(env):
     return tracker, idx, targets, grip
 
 
-def continue_task(env, cfg: AugmentConfig, base: BasePolicy, x_plus: Snapshot, h_star: int) -> tuple[str, Segment | None]:
+def continue_task(
+    env, cfg: AugmentConfig, base: BasePolicy, x_plus: Snapshot, h_star: int
+) -> tuple[str, Segment | None]:
     """pi_base from x+ toward the next subgoal; if it fails, the IK EE fallback. Returns (outcome, segment)."""
     from topovla_ms.planning.controllers import drive_both
 
@@ -371,17 +387,35 @@ def continue_task(env, cfg: AugmentConfig, base: BasePolicy, x_plus: Snapshot, h
         actions.append(a.detach().cpu().clone())
         kept_flags.append(_hv_ok(info, h_star))
 
-    reached = lambda: bool(tracker.reached(env, idx, targets).all())  # noqa: E731 - the oracle's own test
-    res = drive_both(env, targets[0].cpu(), grip[0].cpu(), pos_tol=1e-3, rot_tol=1e-2, max_steps=cfg.continue_steps,
-                     on_step=record, stop=lambda info: not kept_flags[-1] or reached(), path_arm=arm)
+    reached = lambda: bool(tracker.reached(env, idx, targets).all())
+    res = drive_both(
+        env,
+        targets[0].cpu(),
+        grip[0].cpu(),
+        pos_tol=1e-3,
+        rot_tol=1e-2,
+        max_steps=cfg.continue_steps,
+        on_step=record,
+        stop=lambda info: not kept_flags[-1] or reached(),
+        path_arm=arm,
+    )
     ok = reached() and all(kept_flags) and res.info is not None
     seg = Segment(actions, res.tcp_path, res.info, subgoal=targets[0, arm, :3].cpu()) if ok else None
     restore(env, x_plus)
     return ("fallback" if ok else "failed"), seg
 
 
-def record_segment(env, seg: Segment, start: Snapshot, cfg: AugmentConfig, *, source: str, h_star: int,
-                   goal_ok: Callable[[dict], bool], episode_info: dict):
+def record_segment(
+    env,
+    seg: Segment,
+    start: Snapshot,
+    cfg: AugmentConfig,
+    *,
+    source: str,
+    h_star: int,
+    goal_ok: Callable[[dict], bool],
+    episode_info: dict,
+):
     """Replay a segment's actions from `start` with the recorder on; the prompts are the TCP path's
     image waypoints. Returns the Episode, or None when the replay does not reproduce the outcome."""
     from topovla_ms.data.recorder import EpisodeRecorder
@@ -391,8 +425,13 @@ def record_segment(env, seg: Segment, start: Snapshot, cfg: AugmentConfig, *, so
     info = restore(env, start)
     wcfg = WaypointConfig()
     kind = PromptKind.CORRECTION if source == "correction" else PromptKind.CONTINUATION
-    rec = EpisodeRecorder(u, task=cfg.task, source=source, record_env_states=True,
-                          max_waypoints=max(wcfg.max_points, wcfg.continuation_points))
+    rec = EpisodeRecorder(
+        u,
+        task=cfg.task,
+        source=source,
+        record_env_states=True,
+        max_waypoints=max(wcfg.max_points, wcfg.continuation_points),
+    )
     rec.start(info, episode_info=[episode_info])
     cam = Camera.from_params({k: v[0].cpu() for k, v in u.scene_camera_params().items()}, cfg.image_size)
     arm = cfg.task_default("active_arm")
@@ -421,8 +460,10 @@ def _read_progress(path: Path) -> dict:
     try:
         data = json.loads(path.read_text())
         if isinstance(data.get("done"), list) and isinstance(data.get("instances"), dict):
-            return {"done": [int(i) for i in data["done"] if str(i) in data["instances"]],
-                    "instances": data["instances"]}
+            return {
+                "done": [int(i) for i in data["done"] if str(i) in data["instances"]],
+                "instances": data["instances"],
+            }
     except (OSError, ValueError, AttributeError):
         pass
     return {"done": [], "instances": {}}
@@ -469,7 +510,9 @@ def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], An
     return {**counts.summary(), "stored": len(writer.records)}
 
 
-def _run_instance(env, cfg: AugmentConfig, base: BasePolicy, i: int, writer, counts: AugmentCounts, gen: torch.Generator) -> None:
+def _run_instance(
+    env, cfg: AugmentConfig, base: BasePolicy, i: int, writer, counts: AugmentCounts, gen: torch.Generator
+) -> None:
     u = env.unwrapped
     seed = cfg.seed + i
     env.reset(seed=seed)
@@ -493,8 +536,16 @@ def _run_instance(env, cfg: AugmentConfig, base: BasePolicy, i: int, writer, cou
                     counts.corrections_failed += 1
                 else:
                     meta = dict(instance=i, seed=seed, step=t, hv_start=_hv(info))
-                    ep = record_segment(env, seg, x_tilde, cfg, source="correction", h_star=h_star,
-                                        goal_ok=lambda inf: _hv_ok(inf, h_star), episode_info=meta)
+                    ep = record_segment(
+                        env,
+                        seg,
+                        x_tilde,
+                        cfg,
+                        source="correction",
+                        h_star=h_star,
+                        goal_ok=lambda inf: _hv_ok(inf, h_star),
+                        episode_info=meta,
+                    )
                     counts.correction_seconds.append(time.perf_counter() - t0)
                     if ep is None:
                         counts.corrections_failed += 1
@@ -510,9 +561,17 @@ def _run_instance(env, cfg: AugmentConfig, base: BasePolicy, i: int, writer, cou
                             counts.continuations_failed += 1
                         else:
                             tracker, idx, targets, _ = _subgoal_tracker(env)
-                            reach = lambda inf: _hv_ok(inf, h_star) and bool(tracker.reached(env, idx, targets).all())  # noqa: E731
-                            cep = record_segment(env, cseg, x_plus, cfg, source="continuation", h_star=h_star,
-                                                 goal_ok=reach, episode_info={**meta, "subgoal": int(idx[0])})
+                            reach = lambda inf: _hv_ok(inf, h_star) and bool(tracker.reached(env, idx, targets).all())
+                            cep = record_segment(
+                                env,
+                                cseg,
+                                x_plus,
+                                cfg,
+                                source="continuation",
+                                h_star=h_star,
+                                goal_ok=reach,
+                                episode_info={**meta, "subgoal": int(idx[0])},
+                            )
                             if cep is None:
                                 counts.continuations_failed += 1
                             else:
@@ -528,8 +587,16 @@ def _run_instance(env, cfg: AugmentConfig, base: BasePolicy, i: int, writer, cou
 def _add(writer, ep, meta: dict) -> None:
     from topovla_ms.data.format import EpisodeRecord
 
-    rec = EpisodeRecord(index=writer.next_index(), seed=ep.seed, success=ep.is_success, length=ep.length,
-                        source=ep.source, task=ep.task, file=None, info=dict(meta))
+    rec = EpisodeRecord(
+        index=writer.next_index(),
+        seed=ep.seed,
+        success=ep.is_success,
+        length=ep.length,
+        source=ep.source,
+        task=ep.task,
+        file=None,
+        info=dict(meta),
+    )
     writer.add(ep, record=rec)
 
 
@@ -543,8 +610,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--set", dest="set_overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any AugmentConfig field (dotted for nested), e.g. --set rrt.time_limit_s=2")
+    p.add_argument(
+        "--set",
+        dest="set_overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any AugmentConfig field (dotted for nested), e.g. --set rrt.time_limit_s=2",
+    )
     p.add_argument("overrides", nargs="*", help="the same KEY=VALUE overrides without --set (older spelling)")
 
 

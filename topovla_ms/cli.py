@@ -13,18 +13,35 @@ import sys
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "pipeline": ("topovla_ms.pipeline", "run the whole pipeline (collect -> ... -> evaluate), cached and resumable"),
-    "evaluate": ("topovla_ms.evaluate", "closed-loop evaluation of methods (base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle)"),
-    "llamafactory-recipe": ("topovla_ms.learners.vlm.llamafactory",
-                            "write a LLaMA-Factory training YAML with the paper's VLM settings"),
+    "evaluate": (
+        "topovla_ms.evaluate",
+        "closed-loop evaluation of methods (base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle)",
+    ),
+    "llamafactory-recipe": (
+        "topovla_ms.learners.vlm.llamafactory",
+        "write a LLaMA-Factory training YAML with the paper's VLM settings",
+    ),
     "hv-demo": ("topovla_ms.hv_demo", "compute h^v for the bundled example loops and print them"),
     "gallery": ("topovla_ms.gallery", "write example prompted observations (ours + PEEK) into docs/prompts"),
     "collect": ("topovla_ms.collect", "record scripted-oracle demonstrations into a dataset folder (D_nominal)"),
     "export": ("topovla_ms.data.export", "export a dataset folder to LeRobot v3.0 or LLaMA-Factory sharegpt"),
-    "augment": ("topovla_ms.augment", "Algorithm 1: perturb pi_base rollouts, correct h^v mismatches, continue (D_corr, D_cont)"),
-    "train-vla": ("topovla_ms.train_vla", "train, resume or fine-tune a VLA (native flow-matching policy) on dataset folders"),
-    "train-vlm": ("topovla_ms.train_vlm", "train, resume or fine-tune the VLM (h^v + waypoint calls) on dataset folders"),
+    "augment": (
+        "topovla_ms.augment",
+        "Algorithm 1: perturb pi_base rollouts, correct h^v mismatches, continue (D_corr, D_cont)",
+    ),
+    "train-vla": (
+        "topovla_ms.train_vla",
+        "train, resume or fine-tune a VLA (native flow-matching policy) on dataset folders",
+    ),
+    "train-vlm": (
+        "topovla_ms.train_vlm",
+        "train, resume or fine-tune the VLM (h^v + waypoint calls) on dataset folders",
+    ),
     "eval-vlm": ("topovla_ms.vlm_eval", "VLM h^v accuracy on unseen configurations (Table II) and waypoint error"),
-    "tables": ("topovla_ms.tables", "Tables I and II (mean, spread, pooled CI over pipeline seeds) from results/<task>/seed<k>/"),
+    "tables": (
+        "topovla_ms.tables",
+        "Tables I and II (mean, spread, pooled CI over pipeline seeds) from results/<task>/seed<k>/",
+    ),
 }
 
 

@@ -68,8 +68,12 @@ def make_env(cfg: CollectConfig):
     """`gym.make` the task env for recording (one CPU env, flat action space)."""
     from topovla_ms.tasks import make_env as make_task_env
 
-    kwargs: dict[str, Any] = dict(num_envs=1, obs_mode=cfg.obs_mode, sim_backend=cfg.sim_backend,
-                                  domain_randomization=bool(cfg.domain_randomization))
+    kwargs: dict[str, Any] = dict(
+        num_envs=1,
+        obs_mode=cfg.obs_mode,
+        sim_backend=cfg.sim_backend,
+        domain_randomization=bool(cfg.domain_randomization),
+    )
     kwargs.update(cfg.env_kwargs)
     return make_task_env(cfg.task, image_size=cfg.image_size, **kwargs)
 
@@ -124,20 +128,36 @@ def collect(
                 t0 = time.perf_counter()
                 try:
                     ep = record_oracle_episode(
-                        env, oracle, seed=seed, task=cfg.task, max_steps=cfg.max_steps,
+                        env,
+                        oracle,
+                        seed=seed,
+                        task=cfg.task,
+                        max_steps=cfg.max_steps,
                         record_env_states=cfg.record_env_states,
                     )
-                except Exception as e:  # noqa: BLE001 - policy chosen by on_error
+                except Exception as e:
                     n_errors += 1
                     if cfg.on_error == "raise" or (n_errors == len(rows) + 1 and n_errors >= cfg.max_initial_errors):
                         raise
                     dt = time.perf_counter() - t0
                     msg = f"{type(e).__name__}: {e}"
                     tqdm.write(f"episode {i} (seed {seed}) failed with {msg}")
-                    writer.add(None, index=i, store=False, record=EpisodeRecord(
-                        index=i, seed=seed, success=False, length=0, source="nominal", task=cfg.task, file=None,
-                        seconds=dt, info={"error": msg[:500]},
-                    ))
+                    writer.add(
+                        None,
+                        index=i,
+                        store=False,
+                        record=EpisodeRecord(
+                            index=i,
+                            seed=seed,
+                            success=False,
+                            length=0,
+                            source="nominal",
+                            task=cfg.task,
+                            file=None,
+                            seconds=dt,
+                            info={"error": msg[:500]},
+                        ),
+                    )
                     rows.append(dict(index=i, seed=seed, success=False, length=0, seconds=round(dt, 2)))
                     continue
                 dt = time.perf_counter() - t0
@@ -146,10 +166,21 @@ def collect(
                 if ok or cfg.keep_failed:
                     writer.add(ep, index=i, seconds=dt)
                 else:
-                    writer.add(None, index=i, store=False, record=EpisodeRecord(
-                        index=i, seed=seed, success=False, length=ep.length, source=ep.source, task=cfg.task,
-                        file=None, seconds=dt,
-                    ))
+                    writer.add(
+                        None,
+                        index=i,
+                        store=False,
+                        record=EpisodeRecord(
+                            index=i,
+                            seed=seed,
+                            success=False,
+                            length=ep.length,
+                            source=ep.source,
+                            task=cfg.task,
+                            file=None,
+                            seconds=dt,
+                        ),
+                    )
                 rows.append(dict(index=i, seed=seed, success=ok, length=ep.length, seconds=round(dt, 2)))
                 done = len(rows)
                 elapsed = time.perf_counter() - t_start
@@ -161,9 +192,16 @@ def collect(
     total = Dataset(cfg.out).summary()
     succ = sum(r["success"] for r in rows)
     return CollectSummary(
-        out=str(cfg.out), attempted=len(rows), skipped=skipped, successes=succ, failures=len(rows) - succ,
-        seconds=seconds, episodes_per_minute=(60.0 * len(rows) / seconds) if rows and seconds > 0 else 0.0,
-        rows=rows, total_successful=total["successful"], total_episodes=total["episodes"],
+        out=str(cfg.out),
+        attempted=len(rows),
+        skipped=skipped,
+        successes=succ,
+        failures=len(rows) - succ,
+        seconds=seconds,
+        episodes_per_minute=(60.0 * len(rows) / seconds) if rows and seconds > 0 else 0.0,
+        rows=rows,
+        total_successful=total["successful"],
+        total_episodes=total["episodes"],
     )
 
 
@@ -190,16 +228,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="recorded image size")
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode")
     p.add_argument("--keep-failed", action="store_true", default=None, help="also store failed episodes")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any CollectConfig field, e.g. --set env_kwargs.mismatch_prob=0.1")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any CollectConfig field, e.g. --set env_kwargs.mismatch_prob=0.1",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def config_from_args(args: argparse.Namespace) -> CollectConfig:
     flags = {
-        "task": args.task, "episodes": args.episodes, "out": args.out, "seed": args.seed,
-        "domain_randomization": args.domain_randomization, "resume": args.resume,
-        "image_size": args.image_size, "max_steps": args.max_steps, "keep_failed": args.keep_failed,
+        "task": args.task,
+        "episodes": args.episodes,
+        "out": args.out,
+        "seed": args.seed,
+        "domain_randomization": args.domain_randomization,
+        "resume": args.resume,
+        "image_size": args.image_size,
+        "max_steps": args.max_steps,
+        "keep_failed": args.keep_failed,
     }
     overrides = {k: v for k, v in flags.items() if v is not None}
     if getattr(args, "no_progress", False):

@@ -74,8 +74,10 @@ class MethodSpec:
         from topovla_ms.learners.checkpoint import read_config
         from topovla_ms.learners.factory import spec as policy_spec
 
-        for kind, path in (("vla", self.vla if self.name != "oracle" else None),
-                           ("vlm", self.vlm if self.name in VLM_METHODS else None)):
+        for kind, path in (
+            ("vla", self.vla if self.name != "oracle" else None),
+            ("vlm", self.vlm if self.name in VLM_METHODS else None),
+        ):
             if path is None:
                 continue
             if not Path(path).exists():
@@ -83,7 +85,9 @@ class MethodSpec:
             name = read_config(path)["type"]  # FileNotFoundError / ValueError for non-checkpoints
             s = policy_spec(name)
             if s.kind != kind:
-                raise ValueError(f"method {self.name!r}: {path} is a {s.kind.upper()} ({name}), expected a {kind.upper()}")
+                raise ValueError(
+                    f"method {self.name!r}: {path} is a {s.kind.upper()} ({name}), expected a {kind.upper()}"
+                )
 
 
 @dataclass
@@ -157,9 +161,16 @@ def make_env(cfg: EvalConfig, num_envs: int = 1):
     if cfg.max_steps is not None:
         kwargs["max_episode_steps"] = int(cfg.max_steps)
     kwargs.update(cfg.env_kwargs)
-    return make_task_env(CollectConfig(
-        task=cfg.task, image_size=(cfg.image_size, cfg.image_size), sim_backend=cfg.sim_backend,
-        domain_randomization=cfg.domain_randomization, env_kwargs=kwargs, progress=False))
+    return make_task_env(
+        CollectConfig(
+            task=cfg.task,
+            image_size=(cfg.image_size, cfg.image_size),
+            sim_backend=cfg.sim_backend,
+            domain_randomization=cfg.domain_randomization,
+            env_kwargs=kwargs,
+            progress=False,
+        )
+    )
 
 
 def episode_horizon(env: Any, max_steps: int | None = None) -> int:
@@ -224,7 +235,9 @@ class _Prompter:
             shown = rgb
         elif self.spec.name in PEEK_METHODS:
             paths, mask_points = self.vlm.predict_peek(rgb, instruction)
-            shown = torch.stack([torch.as_tensor(self.peek.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)])
+            shown = torch.stack(
+                [torch.as_tensor(self.peek.draw_peek(rgb[i], paths[i], mask_points[i])) for i in range(n)]
+            )
         else:
             if self.spec.name == "ours":
                 hv_hat = self.vlm.predict_hv(rgb, instruction).long().cpu().reshape(-1)
@@ -238,15 +251,23 @@ class _Prompter:
             kinds = torch.where(lengths > 0, kinds.long(), int(P.PromptKind.NONE))
             self.kind_counts[torch.arange(len(kinds)), kinds] += 1
             shown = _draw_batch(P, rgb, waypoints, kinds)
-        errors = (_reference_errors(env, hv, h_star, waypoints, rgb.shape[1:3])
-                  if self.spec.name == "ours" and labelled else [None] * n)
+        errors = (
+            _reference_errors(env, hv, h_star, waypoints, rgb.shape[1:3])
+            if self.spec.name == "ours" and labelled
+            else [None] * n
+        )
         self.updates += [[] for _ in range(n - len(self.updates))]  # a caller batching more images than envs
         for i in range(n):
-            self.updates[i].append({
-                "step": int(self.step), "hv": int(hv[i]) if labelled else None, "hv_valid": bool(valid[i]),
-                "hv_pred": None if hv_hat is None else int(hv_hat[i]),
-                "kind": None if self.spec.name in ("base", "ours-noprompt", *PEEK_METHODS) else int(kinds[i]),
-                "waypoint_error_px": None if errors[i] is None else round(float(errors[i]), 2)})
+            self.updates[i].append(
+                {
+                    "step": int(self.step),
+                    "hv": int(hv[i]) if labelled else None,
+                    "hv_valid": bool(valid[i]),
+                    "hv_pred": None if hv_hat is None else int(hv_hat[i]),
+                    "kind": None if self.spec.name in ("base", "ours-noprompt", *PEEK_METHODS) else int(kinds[i]),
+                    "waypoint_error_px": None if errors[i] is None else round(float(errors[i]), 2),
+                }
+            )
         return shown
 
     def stats(self, i: int) -> dict:
@@ -257,8 +278,9 @@ class _Prompter:
         return d
 
 
-def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoints: Sequence[torch.Tensor],
-                      image_hw: tuple[int, int]) -> list[float | None]:
+def _reference_errors(
+    env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoints: Sequence[torch.Tensor], image_hw: tuple[int, int]
+) -> list[float | None]:
     """Per env, the waypoint error (pixels, `vlm_eval.polyline_error_px`) of the drawn prompt against the
     reference prompt, where one exists: where the simulator's h^v != h* (a correction is due), the arrow from
     the active TCP to the subgoal a scripted oracle would pursue from this state (what `ours-gt` falls back
@@ -284,7 +306,9 @@ def _reference_errors(env: Any, hv: torch.Tensor, h_star: torch.Tensor, waypoint
         cam = Camera.from_params({k: v[i].cpu() for k, v in params.items()}, tuple(image_hw))
         ref = continuation_waypoints(tcp[i], goal[i], cam)
         if ref.shape[0]:
-            out[i] = polyline_error_px(torch.as_tensor(waypoints[i]).reshape(-1, 2).float(), ref.float(), tuple(image_hw))
+            out[i] = polyline_error_px(
+                torch.as_tensor(waypoints[i]).reshape(-1, 2).float(), ref.float(), tuple(image_hw)
+            )
     return out
 
 
@@ -338,8 +362,15 @@ class RolloutTimes:
     total_s: float = 0.0
 
 
-def rollout(env: Any, method: _Method, seeds: Sequence[int], *, max_steps: int | None = None,
-            video_envs: int = 0, video_every: int = 10) -> tuple[list[TrialResult], list[list[np.ndarray]], RolloutTimes]:
+def rollout(
+    env: Any,
+    method: _Method,
+    seeds: Sequence[int],
+    *,
+    max_steps: int | None = None,
+    video_envs: int = 0,
+    video_every: int = 10,
+) -> tuple[list[TrialResult], list[list[np.ndarray]], RolloutTimes]:
     """Run `len(seeds)` == num_envs trials to the end; returns results, video frames of the first
     `video_envs` envs (the images the VLA saw, at its updates) and a timing breakdown."""
     from topovla_ms.policies import PolicyObservation
@@ -396,8 +427,10 @@ def rollout(env: Any, method: _Method, seeds: Sequence[int], *, max_steps: int |
             for i in range(len(frames)):
                 frames[i].append(np.asarray(shown[i]))
         if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != env.action_space.shape[-1]:
-            raise ValueError(f"method {method.spec.name!r} returned actions of shape {tuple(chunk.shape)}, "
-                             f"expected [{n}, H_a, {env.action_space.shape[-1]}]")
+            raise ValueError(
+                f"method {method.spec.name!r} returned actions of shape {tuple(chunk.shape)}, "
+                f"expected [{n}, H_a, {env.action_space.shape[-1]}]"
+            )
         if not torch.isfinite(chunk).all():
             raise ValueError(f"method {method.spec.name!r} returned NaN/inf actions (seeds {list(seeds)}, step {t})")
         chunk = chunk.clamp(-1.0, 1.0).to(u.device)
@@ -417,12 +450,22 @@ def rollout(env: Any, method: _Method, seeds: Sequence[int], *, max_steps: int |
         tm.step_s += time.perf_counter() - t0
     task = task_name_of(env)
     p = method.prompter
-    results = [TrialResult(
-        method=method.spec.name, task=task, seed=int(seed), success=bool(success[i]),
-        mismatched_start=bool(hv0[i] != h_star), reached_h_star=bool(reached[i]), length=int(length[i]),
-        hv_predictions=int(p.calls[i]) if p is not None else 0,
-        hv_correct_predictions=int(p.hits[i]) if p is not None else 0,
-        h_star=h_star, updates=list(p.updates[i]) if p is not None else []) for i, seed in enumerate(seeds)]
+    results = [
+        TrialResult(
+            method=method.spec.name,
+            task=task,
+            seed=int(seed),
+            success=bool(success[i]),
+            mismatched_start=bool(hv0[i] != h_star),
+            reached_h_star=bool(reached[i]),
+            length=int(length[i]),
+            hv_predictions=int(p.calls[i]) if p is not None else 0,
+            hv_correct_predictions=int(p.hits[i]) if p is not None else 0,
+            h_star=h_star,
+            updates=list(p.updates[i]) if p is not None else [],
+        )
+        for i, seed in enumerate(seeds)
+    ]
     tm.total_s = time.perf_counter() - t_start
     return results, frames, tm
 
@@ -466,7 +509,9 @@ class _Runner:
         self.env: Any = None
         self.methods: dict[str, _Method] = {}
 
-    def run(self, spec: MethodSpec, seeds: Sequence[int], video_seeds: Sequence[int], video_dir: str | None) -> list[dict]:
+    def run(
+        self, spec: MethodSpec, seeds: Sequence[int], video_seeds: Sequence[int], video_dir: str | None
+    ) -> list[dict]:
         cfg = self.cfg
         if self.env is None:
             self.env = make_env(cfg, num_envs=cfg.num_envs)
@@ -492,7 +537,9 @@ class _Runner:
                 # renamed into place, and the same in two runs of the same config (determinism check)
                 r.video = f"{Path(video_dir).name}/{path.name}"
             row = asdict(r)
-            row["timing"] = {k: (round(v / len(batch), 4) if isinstance(v, float) else v) for k, v in asdict(tm).items()}
+            row["timing"] = {
+                k: (round(v / len(batch), 4) if isinstance(v, float) else v) for k, v in asdict(tm).items()
+            }
             if method.prompter is not None and method.spec.name in ("ours", "ours-gt"):
                 row["prompts"] = method.prompter.stats(i)
             rows.append(row)
@@ -509,7 +556,8 @@ _WORKER: _Runner | None = None
 
 
 def _init_worker(cfg: EvalConfig) -> None:
-    """Pool initializer (spawned process): `cfg.torch_threads` (1) torch threads, one env + models for all its trials."""
+    """Pool initializer (spawned process): `cfg.torch_threads` (1) torch threads, one env + models for all
+    its trials."""
     global _WORKER
     torch.set_num_threads(cfg.torch_threads)
     _WORKER = _Runner(cfg)
@@ -551,22 +599,30 @@ def _check_key(out: Path, cfg: EvalConfig, methods: Sequence[MethodSpec]) -> Non
         except json.JSONDecodeError as e:
             raise ValueError(f"corrupt {f}: {e}") from e
         if old.get("config") != new["config"]:
-            diff = sorted(k for k in set(old.get("config", {})) | set(new["config"])
-                          if old.get("config", {}).get(k) != new["config"].get(k))
-            raise ValueError(f"{out} holds trials of a different evaluation config (differs in {diff}); "
-                             "use another output folder or delete it")
+            diff = sorted(
+                k
+                for k in set(old.get("config", {})) | set(new["config"])
+                if old.get("config", {}).get(k) != new["config"].get(k)
+            )
+            raise ValueError(
+                f"{out} holds trials of a different evaluation config (differs in {diff}); "
+                "use another output folder or delete it"
+            )
         for name, m in new["methods"].items():
             if name in old.get("methods", {}) and old["methods"][name] != m:
-                raise ValueError(f"{out} holds {name!r} trials of other checkpoints ({old['methods'][name]}); "
-                                 "use another output folder or delete it")
+                raise ValueError(
+                    f"{out} holds {name!r} trials of other checkpoints ({old['methods'][name]}); "
+                    "use another output folder or delete it"
+                )
         new["methods"] = {**old.get("methods", {}), **new["methods"]}
     tmp = f.with_suffix(".tmp")
     tmp.write_text(json.dumps(new, indent=2))
     tmp.replace(f)
 
 
-def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path, *,
-             progress: bool = True) -> dict[str, Path]:
+def evaluate(
+    cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path, *, progress: bool = True
+) -> dict[str, Path]:
     """Evaluate every method on the same seeds; write results.json/trials.csv/report.md/success.png/videos.
 
     Trials already in `out_dir/trials.jsonl` (from a crashed or shorter run with the same config) are
@@ -599,7 +655,7 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
         todo = [s for s in seeds if (spec.name, s) not in have]
         video_seeds = [s for s in seeds[: cfg.videos] if s in todo]
         for i in range(0, len(todo), cfg.num_envs):
-            jobs.append((spec, todo[i:i + cfg.num_envs], video_seeds, video_dir))
+            jobs.append((spec, todo[i : i + cfg.num_envs], video_seeds, video_dir))
     bar = tqdm(total=len(jobs), desc=f"evaluate {cfg.task}", unit="batch", disable=not progress)
     t0 = time.time()
 
@@ -629,8 +685,10 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
     finally:
         bar.close()
     wanted = {(m.name, s) for m in methods for s in seeds}
-    rows = sorted({(r["method"], r["seed"]): r for r in finished if (r["method"], r["seed"]) in wanted}.values(),
-                  key=lambda r: (names.index(r["method"]), r["seed"]))
+    rows = sorted(
+        {(r["method"], r["seed"]): r for r in finished if (r["method"], r["seed"]) in wanted}.values(),
+        key=lambda r: (names.index(r["method"]), r["seed"]),
+    )
     trials = [TrialResult(**{k: v for k, v in r.items() if k not in ("timing", "prompts")}) for r in rows]
     from topovla_ms import splits
 
@@ -642,9 +700,17 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
         ts = [r["timing"] for r in rows if r["method"] == name and "timing" in r]
         if ts:
             timing[name] = {k: round(sum(t[k] for t in ts) / len(ts), 4) for k in ts[0]}
-    (out / "eval_config.json").write_text(json.dumps(
-        {"config": asdict(cfg), "methods": [asdict(m) for m in methods], "seconds": round(time.time() - t0, 2),
-         "seconds_per_trial": timing}, indent=2))
+    (out / "eval_config.json").write_text(
+        json.dumps(
+            {
+                "config": asdict(cfg),
+                "methods": [asdict(m) for m in methods],
+                "seconds": round(time.time() - t0, 2),
+                "seconds_per_trial": timing,
+            },
+            indent=2,
+        )
+    )
     return paths
 
 
@@ -655,14 +721,28 @@ def evaluate(cfg: EvalConfig, methods: Sequence[MethodSpec], out_dir: str | Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # flags left unset keep the --config file's value, else EvalConfig's default (shown)
     p.add_argument("--config", type=Path, default=None, help="YAML with EvalConfig fields; flags and --set override it")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any EvalConfig field, e.g. --set gt_prompts.num_candidates=4")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any EvalConfig field, e.g. --set gt_prompts.num_candidates=4",
+    )
     p.add_argument("--task", default=None, help="a task name (default: box_pickup)")
-    p.add_argument("--method", action="append", required=True,
-                   help="NAME[:VLA_CKPT[:VLM_CKPT]], repeatable, e.g. ours:runs/q/vla:runs/q/vlm or oracle")
+    p.add_argument(
+        "--method",
+        action="append",
+        required=True,
+        help="NAME[:VLA_CKPT[:VLM_CKPT]], repeatable, e.g. ours:runs/q/vla:runs/q/vlm or oracle",
+    )
     p.add_argument("--trials", type=int, default=None, help="trials per method (default: 10)")
-    p.add_argument("--split", choices=("val", "test"), default=None,
-                   help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)")
+    p.add_argument(
+        "--split",
+        choices=("val", "test"),
+        default=None,
+        help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)",
+    )
     p.add_argument("--seed", type=int, default=None, help="first trial seed (default: the split's first)")
     p.add_argument("--mismatch-prob", type=float, default=None, help="default: 0.5")
     p.add_argument("--workers", type=int, default=None, help="default: 1")
@@ -687,10 +767,20 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given (`config.load_config`)."""
     from topovla_ms.config import load_config, to_dict
 
-    flags = {"task": args.task, "trials": args.trials, "split": args.split, "seed": args.seed,
-             "mismatch_prob": args.mismatch_prob, "workers": args.workers, "num_envs": args.num_envs,
-             "sim_backend": args.sim_backend, "image_size": args.image_size, "max_steps": args.max_steps,
-             "videos": args.videos, "domain_randomization": args.domain_randomization}
+    flags = {
+        "task": args.task,
+        "trials": args.trials,
+        "split": args.split,
+        "seed": args.seed,
+        "mismatch_prob": args.mismatch_prob,
+        "workers": args.workers,
+        "num_envs": args.num_envs,
+        "sim_backend": args.sim_backend,
+        "image_size": args.image_size,
+        "max_steps": args.max_steps,
+        "videos": args.videos,
+        "domain_randomization": args.domain_randomization,
+    }
     cfg = load_config(EvalConfig, getattr(args, "config", None), list(getattr(args, "overrides", [])))
     given = {k: v for k, v in flags.items() if v is not None}
     return load_config(EvalConfig, {**to_dict(cfg), **given}) if given else cfg

@@ -169,7 +169,9 @@ class Painter:
         px, d, ok = self._px(pts)
         if ok:
             poly = np.round(px * 16).astype(np.int32)
-            self.items.append((float(d.mean()) + depth_bias, lambda im: cv2.fillPoly(im, [poly], color, cv2.LINE_AA, 4)))
+            self.items.append(
+                (float(d.mean()) + depth_bias, lambda im: cv2.fillPoly(im, [poly], color, cv2.LINE_AA, 4))
+            )
 
     def cuboid(self, center, half, color, light=(0.3, -0.5, 0.8)) -> None:
         c, h = np.asarray(center, dtype=np.float64), np.asarray(half, dtype=np.float64)
@@ -202,7 +204,10 @@ class Painter:
             w = max(1, int(round(2 * radius * f / float((d[i] + d[i + 1]) / 2))))
             pa, pb = tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int))
             self.items.append(
-                (float((d[i] + d[i + 1]) / 2), lambda im, pa=pa, pb=pb, w=w: cv2.line(im, pa, pb, color, w, cv2.LINE_AA, 4))
+                (
+                    float((d[i] + d[i + 1]) / 2),
+                    lambda im, pa=pa, pb=pb, w=w: cv2.line(im, pa, pb, color, w, cv2.LINE_AA, 4),
+                )
             )
 
     def gripper(self, tcp, color=(235, 235, 235)) -> None:
@@ -229,16 +234,23 @@ def _table(p: Painter) -> None:
 def _synthetic_box() -> Scenario:
     cam = Camera.look_at(SCENE_EYE, SCENE_TARGET, SCENE_FOV, SCENE_SIZE)
     g = BoxGeometry(
-        gate_x=0.40, half_width=0.15, rack_height=0.32, box_center=(0.60, 0.0, 0.10), box_half=(0.06, 0.11, 0.10),
+        gate_x=0.40,
+        half_width=0.15,
+        rack_height=0.32,
+        box_center=(0.60, 0.0, 0.10),
+        box_half=(0.06, 0.11, 0.10),
         handles=((0.60, 0.215, 0.14), (0.60, -0.215, 0.14)),
-        ee_mismatched=((0.22, 0.40, 0.21), (0.46, -0.05, 0.17)), ee_matched=((0.22, 0.40, 0.21), (0.25, -0.38, 0.22)),
+        ee_mismatched=((0.22, 0.40, 0.21), (0.46, -0.05, 0.17)),
+        ee_matched=((0.22, 0.40, 0.21), (0.25, -0.38, 0.22)),
     )
 
     def scene(ee) -> np.ndarray:
         p = Painter(cam)
         _table(p)
         for sgn in (-1, 1):
-            p.tube([[g.gate_x, sgn * g.half_width, 0], [g.gate_x, sgn * g.half_width, g.rack_height]], 0.01, (92, 92, 102))
+            p.tube(
+                [[g.gate_x, sgn * g.half_width, 0], [g.gate_x, sgn * g.half_width, g.rack_height]], 0.01, (92, 92, 102)
+            )
             hx, hy, hz = g.handles[0 if sgn > 0 else 1]
             yo = sgn * 0.32
             loop = [[hx, sgn * 0.11, hz - 0.06], [hx, yo, hz - 0.06], [hx, yo, hz + 0.04], [hx, sgn * 0.11, hz + 0.04]]
@@ -251,9 +263,18 @@ def _synthetic_box() -> Scenario:
 
     corr, cont, ee, objs, grip = _box_plans(g)
     return Scenario(
-        "box_pickup", "synthetic", cam, scene(g.ee_mismatched), corr,
+        "box_pickup",
+        "synthetic",
+        cam,
+        scene(g.ee_mismatched),
+        corr,
         "right gripper starts through the gate (h^v = 1, h* = 0): back out and around its post",
-        scene(g.ee_matched), cont, "h^v = h*: reach for the right handle", ee, objs, grip,
+        scene(g.ee_matched),
+        cont,
+        "h^v = h*: reach for the right handle",
+        ee,
+        objs,
+        grip,
     )
 
 
@@ -287,17 +308,27 @@ def _synthetic_cable() -> Scenario:
     right = torch.cat([correction, _hold(correction[-1], T1)])
     left = torch.cat([_segment(left0, left0, T0), _segment(left0, tip_ok + [0, 0.04, 0.0], T1)])
     ee = torch.stack([left, right], 1)
-    cab = torch.stack([cable(torch.as_tensor(right[t]).numpy(), c + [0, -0.1, 0] if t >= 40 else via_wrong) for t in range(T0 + T1)])
+    cab = torch.stack(
+        [cable(torch.as_tensor(right[t]).numpy(), c + [0, -0.1, 0] if t >= 40 else via_wrong) for t in range(T0 + T1)]
+    )
     ring_pts = torch.as_tensor(np.stack(ring[::4])).unsqueeze(0).expand(T0 + T1, -1, -1)
     objs = torch.cat([cab, ring_pts], dim=1)
     grip = torch.zeros(T0 + T1, 2, dtype=torch.bool)
     grip[:, 1] = True
     grip[T0:, 0] = True
     return Scenario(
-        "cable_threading", "synthetic", cam, scene([left0, tip_wrong], cable(tip_wrong, via_wrong)), correction,
+        "cable_threading",
+        "synthetic",
+        cam,
+        scene([left0, tip_wrong], cable(tip_wrong, via_wrong)),
+        correction,
         "cable passed below the ring (h^v = 0, h* = 1): back out and thread it through the ring centre",
-        scene([left0, tip_ok], cable(tip_ok, c + [0, -0.1, 0])), cont,
-        "h^v = h*: the left arm takes the threaded tip", ee, objs, grip,
+        scene([left0, tip_ok], cable(tip_ok, c + [0, -0.1, 0])),
+        cont,
+        "h^v = h*: the left arm takes the threaded tip",
+        ee,
+        objs,
+        grip,
     )
 
 
@@ -322,15 +353,27 @@ def _synthetic_rope() -> Scenario:
     right = torch.cat([_segment(right0, grasp, T0), _segment(grasp, pull_to, T1)])
     left = _hold(left0, T0 + T1)
     ee = torch.stack([left, right], 1)
-    ropes = [rope] * T0 + [rope + (right[T0 + i] - right[T0]).unsqueeze(0) * torch.linspace(0, 1, 30, dtype=torch.float64).unsqueeze(-1) for i in range(T1)]
+    ropes = [rope] * T0 + [
+        rope + (right[T0 + i] - right[T0]).unsqueeze(0) * torch.linspace(0, 1, 30, dtype=torch.float64).unsqueeze(-1)
+        for i in range(T1)
+    ]
     objs = torch.stack(ropes)
     grip = torch.zeros(T0 + T1, 2, dtype=torch.bool)
     grip[T0:, 1] = True
     img = scene([left0, right0], rope)
     return Scenario(
-        "rope_pulling", "synthetic", cam, img, None,
+        "rope_pulling",
+        "synthetic",
+        cam,
+        img,
+        None,
         "Rope Pulling has no obstacle loop: h^v never needs correcting, so it has no correction prompts",
-        img, cont, "reach for the rope end", ee, objs, grip,
+        img,
+        cont,
+        "reach for the rope end",
+        ee,
+        objs,
+        grip,
     )
 
 
@@ -380,8 +423,15 @@ class Rollout:
     subgoal: torch.Tensor  # [T] long: index into the oracle's subgoal_names
 
     def __add__(self, other: Rollout) -> Rollout:
-        return Rollout(*(torch.cat([a, b]) for a, b in zip(
-            (self.ee, self.objects, self.gripper, self.subgoal), (other.ee, other.objects, other.gripper, other.subgoal))))
+        return Rollout(
+            *(
+                torch.cat([a, b])
+                for a, b in zip(
+                    (self.ee, self.objects, self.gripper, self.subgoal),
+                    (other.ee, other.objects, other.gripper, other.subgoal),
+                )
+            )
+        )
 
     def first(self, name: str, names: list[str]) -> int:
         hit = (self.subgoal == names.index(name)).nonzero()
@@ -442,9 +492,14 @@ def _sim_box(seed: int) -> Scenario:
         centres, _ = u.handle_frames()
         box_p = u.box.pose.p[0].double().tolist()
         geom = BoxGeometry(
-            gate_x=gx, half_width=p, rack_height=float(u.rack_height[0]), box_center=tuple(box_p),
-            box_half=tuple(u.box_half_size), handles=tuple(tuple(c) for c in centres[0].double().tolist()),
-            ee_mismatched=tuple(tuple(e) for e in ee_m.tolist()), ee_matched=((0, 0, 0), (0, 0, 0)),
+            gate_x=gx,
+            half_width=p,
+            rack_height=float(u.rack_height[0]),
+            box_center=tuple(box_p),
+            box_half=tuple(u.box_half_size),
+            handles=tuple(tuple(c) for c in centres[0].double().tolist()),
+            ee_mismatched=tuple(tuple(e) for e in ee_m.tolist()),
+            ee_matched=((0, 0, 0), (0, 0, 0)),
         )
         # the continuation panel: same rack/box seed, no mismatch
         img_c, cam_c, ee_c = snapshot(False, s)
@@ -454,9 +509,18 @@ def _sim_box(seed: int) -> Scenario:
         cont = (ee_c[1], centres_c[0, 1].double())
         hv = _hv(u)
     sc = Scenario(
-        "box_pickup", "sim", cam, img_m, corr,
+        "box_pickup",
+        "sim",
+        cam,
+        img_m,
+        corr,
         f"seed {s}: right gripper starts through the gate (h^v = 1, h* = 0): back out and around its post",
-        img_c, cont, f"seed {s}, no mismatch (h^v = {hv}): reach for the right handle", ee, objs, grip,
+        img_c,
+        cont,
+        f"seed {s}, no mismatch (h^v = {hv}): reach for the right handle",
+        ee,
+        objs,
+        grip,
     )
     if not torch.allclose(cam.intrinsic_cv, cam_c.intrinsic_cv):
         sc.notes.append("camera changed between resets")
@@ -490,12 +554,19 @@ def _sim_cable(seed: int) -> Scenario:
     # the correcting motion is the right arm's align + thread: the held tip goes through the ring
     corr = ep.ee[: ep.first("left_pre", names) + 1, 1]
     return Scenario(
-        "cable_threading", "sim", cam, img0, corr,
+        "cable_threading",
+        "sim",
+        cam,
+        img0,
+        corr,
         f"seed {s}: the held tip starts before the ring (h^v = 0, h* = 1): the oracle's align + thread carries "
         "it through the ring (right TCP path)",
-        img_c, (cont_ee, cont_goal),
+        img_c,
+        (cont_ee, cont_goal),
         f"seed {s}, threaded (h^v = 1 = h*): the {('left', 'right')[arm]} arm's next subgoal `{nxt}`",
-        ep.ee, ep.objects, ep.gripper,
+        ep.ee,
+        ep.objects,
+        ep.gripper,
     )
 
 
@@ -514,11 +585,18 @@ def _sim_rope(seed: int) -> Scenario:
         nxt = oracle.subgoal_names[int(oracle.subgoal_index[0])]
         ep = _roll_out(env, oracle, until="pre_grasp_2", max_steps=300)
     return Scenario(
-        "rope_pulling", "sim", cam, img, None,
+        "rope_pulling",
+        "sim",
+        cam,
+        img,
+        None,
         "Rope Pulling's obstacle loop lies far below the floor, so h^v = h* = 0 always: it has no correction prompts",
-        img, (cont_ee, cont_goal),
+        img,
+        (cont_ee, cont_goal),
         f"seed {seed} (h^v = {hv} = h*): the {('left', 'right')[arm]} arm's next subgoal `{nxt}`, above the grasp link",
-        ep.ee, ep.objects, ep.gripper,
+        ep.ee,
+        ep.objects,
+        ep.gripper,
     )
 
 
@@ -530,7 +608,8 @@ SIM: dict[str, Callable[[int], Scenario]] = {
 
 
 def build_scenario(task: str, source: str = "auto", seed: int = 0) -> Scenario:
-    """A task's gallery scenario from the simulator (``sim``), the synthetic renderer, or the first that works (``auto``)."""
+    """A task's gallery scenario from the simulator (``sim``), the synthetic renderer, or the first that
+    works (``auto``)."""
     if task not in SYNTHETIC:
         raise ValueError(f"unknown task {task!r}; known: {list(SYNTHETIC)}")
     if source not in ("auto", "sim", "synthetic"):
@@ -539,7 +618,7 @@ def build_scenario(task: str, source: str = "auto", seed: int = 0) -> Scenario:
         return SYNTHETIC[task]()
     try:
         return SIM[task](seed)
-    except Exception as e:  # noqa: BLE001 - auto mode falls back, but says why
+    except Exception as e:
         if source == "sim":
             raise
         sc = SYNTHETIC[task]()
@@ -553,7 +632,8 @@ def build_scenario(task: str, source: str = "auto", seed: int = 0) -> Scenario:
 
 
 def panel(before: np.ndarray, after: np.ndarray, caption: str, scale: int = 2) -> np.ndarray:
-    """``before | after`` side by side, enlarged (nearest neighbour, so the pixels the policy sees stay visible), captioned."""
+    """``before | after`` side by side, enlarged (nearest neighbour, so the pixels the policy sees stay
+    visible), captioned."""
     row = np.concatenate([before, np.full((before.shape[0], 4, 3), 255, np.uint8), after], axis=1)
     row = cv2.resize(row, (row.shape[1] * scale, row.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
     bar = np.full((28, row.shape[1], 3), 255, np.uint8)
@@ -567,26 +647,50 @@ def render_scenario(sc: Scenario, peek_t: int = 0) -> list[dict]:
     if sc.correction_path is not None:
         wp = correction_waypoints(sc.correction_path, sc.camera)
         img = draw_prompt(sc.image, wp, PromptKind.CORRECTION)
-        out.append(dict(name=f"{sc.task}_correction", image=panel(sc.image, img, f"{sc.task}: h^v correction (cyan)"),
-                        target=format_waypoints(wp), note=sc.correction_note))
+        out.append(
+            dict(
+                name=f"{sc.task}_correction",
+                image=panel(sc.image, img, f"{sc.task}: h^v correction (cyan)"),
+                target=format_waypoints(wp),
+                note=sc.correction_note,
+            )
+        )
     ee, goal = sc.continuation
     wp = continuation_waypoints(ee, goal, sc.camera)
     img = draw_prompt(sc.continuation_image, wp, PromptKind.CONTINUATION)
-    out.append(dict(name=f"{sc.task}_continuation", image=panel(sc.continuation_image, img, f"{sc.task}: task continuation (green)"),
-                    target=format_waypoints(wp), note=sc.continuation_note))
-    label = peek_labels(sc.peek_ee, sc.peek_objects, sc.camera, t=peek_t, gripper_closed=sc.peek_gripper, cfg=PeekLabelConfig())
+    out.append(
+        dict(
+            name=f"{sc.task}_continuation",
+            image=panel(sc.continuation_image, img, f"{sc.task}: task continuation (green)"),
+            target=format_waypoints(wp),
+            note=sc.continuation_note,
+        )
+    )
+    label = peek_labels(
+        sc.peek_ee, sc.peek_objects, sc.camera, t=peek_t, gripper_closed=sc.peek_gripper, cfg=PeekLabelConfig()
+    )
     img = draw_peek(sc.image, label, None)
-    out.append(dict(name=f"{sc.task}_peek", image=panel(sc.image, img, f"{sc.task}: PEEK (mask + red gradient path)"),
-                    target=format_peek(label),
-                    note="PEEK labels: paths of the arms moving in the current sub-trajectory, mask points on moved objects and grippers"))
+    out.append(
+        dict(
+            name=f"{sc.task}_peek",
+            image=panel(sc.image, img, f"{sc.task}: PEEK (mask + red gradient path)"),
+            target=format_peek(label),
+            note="PEEK labels: paths of the arms moving in the current sub-trajectory, "
+            "mask points on moved objects and grippers",
+        )
+    )
     return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("docs/prompts"), help="output folder (default docs/prompts)")
     parser.add_argument("--tasks", nargs="+", default=list(SYNTHETIC), choices=list(SYNTHETIC))
-    parser.add_argument("--source", choices=("auto", "sim", "synthetic"), default="auto",
-                        help="scenes from the simulator, the synthetic renderer, or sim where available (default)")
+    parser.add_argument(
+        "--source",
+        choices=("auto", "sim", "synthetic"),
+        default="auto",
+        help="scenes from the simulator, the synthetic renderer, or sim where available (default)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="first env seed tried for simulator scenes")
     parser.add_argument("--scale", type=int, default=2, help="panel enlargement factor (nearest neighbour)")
 

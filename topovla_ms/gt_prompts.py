@@ -64,22 +64,28 @@ class GroundTruthPrompter:
     Counters `plans`, `plan_failures` and `kinds_shown` say what happened in the current episode.
     """
 
-    def __init__(self, env: Any, config: GTPromptConfig | None = None,
-                 waypoint_config: WaypointConfig | None = None):
+    def __init__(self, env: Any, config: GTPromptConfig | None = None, waypoint_config: WaypointConfig | None = None):
         from topovla_ms.augment import AugmentConfig
         from topovla_ms.tasks import task_name_of, task_spec
 
         u = env.unwrapped
         if u.num_envs != 1:
-            raise ValueError(f"GroundTruthPrompter plans for one env at a time; got num_envs={u.num_envs} "
-                             "(evaluate ours-gt with num_envs=1 and workers for parallelism)")
+            raise ValueError(
+                f"GroundTruthPrompter plans for one env at a time; got num_envs={u.num_envs} "
+                "(evaluate ours-gt with num_envs=1 and workers for parallelism)"
+            )
         if str(u.device) != "cpu":
             raise ValueError(f"GroundTruthPrompter needs the CPU simulator (contact checks), got device {u.device}")
         self.task = task_name_of(env)
         self.config = config or GTPromptConfig()
         self.arm = self.config.active_arm if self.config.active_arm is not None else task_spec(self.task).active_arm
-        self.augment_config = AugmentConfig(task=self.task, num_candidates=self.config.num_candidates,
-                                            rrt=dict(self.config.rrt), active_arm=self.arm, progress=False)
+        self.augment_config = AugmentConfig(
+            task=self.task,
+            num_candidates=self.config.num_candidates,
+            rrt=dict(self.config.rrt),
+            active_arm=self.arm,
+            progress=False,
+        )
         self.waypoint_config = waypoint_config or WaypointConfig()
         self.h_star = int(u.h_star)
         self.image_size = (int(u.camera_height), int(u.camera_width))
@@ -126,10 +132,10 @@ class GroundTruthPrompter:
     def _correction(self, env: Any, hv: int, tcp: torch.Tensor, cam: Camera) -> tuple[torch.Tensor, PromptKind]:
         if self._path is not None and self._path_hv == hv:
             path = self._path
-            d = (path[self._progress:] - tcp).norm(dim=-1)
+            d = (path[self._progress :] - tcp).norm(dim=-1)
             self._progress += int(d.argmin())  # progress along the path never goes back
             if self._progress < path.shape[0] - 1:
-                remaining = torch.cat([tcp[None], path[self._progress + 1:]])
+                remaining = torch.cat([tcp[None], path[self._progress + 1 :]])
                 return correction_waypoints(remaining, cam, self.waypoint_config), PromptKind.CORRECTION
         # no plan, h^v changed, or the path is used up with h^v still wrong: plan (unless it just failed)
         self._path = None

@@ -79,7 +79,9 @@ def example_pairs(n: int = 64) -> dict[str, ExamplePair]:
         "torus_T(2,4)": ExamplePair(*torus_link(n, 2), -2, "torus link T(2,4)"),
         "whitehead": ExamplePair(fig8, wring, 0, "Whitehead link (linked, Lk = 0)"),
         "threaded_twice": ExamplePair(
-            circle(n, radius=2.0), torus_curve(n, 2, 0.0, big_r=2.0, small_r=0.5), -2,
+            circle(n, radius=2.0),
+            torus_curve(n, 2, 0.0, big_r=2.0, small_r=0.5),
+            -2,
             "loop threaded twice through a ring",
         ),
     }
@@ -103,10 +105,17 @@ def run(args: argparse.Namespace) -> int:
     rows = [("example", "h^v", "expected", "raw Lk", "|Lk - h^v|", "valid", "min dist")]
     for i, k in enumerate(names):
         value = float(res.value[i])
-        rows.append((
-            pairs[k].description, str(int(res.hv[i])), str(pairs[k].expected), f"{value:+.9f}",
-            f"{abs(value - int(res.hv[i])):.1e}", str(bool(res.valid[i])), f"{float(res.min_distance[i]):.4f}",
-        ))
+        rows.append(
+            (
+                pairs[k].description,
+                str(int(res.hv[i])),
+                str(pairs[k].expected),
+                f"{value:+.9f}",
+                f"{abs(value - int(res.hv[i])):.1e}",
+                str(bool(res.valid[i])),
+                f"{float(res.min_distance[i]):.4f}",
+            )
+        )
     widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
     for j, r in enumerate(rows):
         print("  ".join(cell.ljust(w) for cell, w in zip(r, widths)))

@@ -112,8 +112,12 @@ def available() -> bool:
             if not isinstance(e, ImportError):
                 import warnings
 
-                warnings.warn(f"the Numba h^v kernel failed to build ({type(e).__name__}: {e}); using the numpy "
-                              "kernel (same results, ~5x slower at one env's size)", RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    f"the Numba h^v kernel failed to build ({type(e).__name__}: {e}); using the numpy "
+                    "kernel (same results, ~5x slower at one env's size)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
     return _KERNEL is not None
 
 

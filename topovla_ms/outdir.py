@@ -19,8 +19,9 @@ def _real(p: str | Path) -> Path:
     return Path(os.path.realpath(os.path.abspath(p)))
 
 
-def check_not_overlapping(out: str | Path, inputs: Iterable[str | Path], *, flag: str = "--out",
-                          input_flag: str = "--data") -> None:
+def check_not_overlapping(
+    out: str | Path, inputs: Iterable[str | Path], *, flag: str = "--out", input_flag: str = "--data"
+) -> None:
     """Refuse an output folder that is, contains or lies inside one of the inputs."""
     o = _real(out)
     for src in inputs:
@@ -52,8 +53,9 @@ def check_out_folder(out: str | Path, *, overwrite: bool, flag: str = "--out") -
 
 
 @contextlib.contextmanager
-def staged_output(out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = (),
-                  flag: str = "--out") -> Iterator[Path]:
+def staged_output(
+    out: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = (), flag: str = "--out"
+) -> Iterator[Path]:
     """Yield a fresh temporary sibling of `out` to write into; on success it replaces `out`.
 
     Checked before anything is written: `out` does not overlap `inputs`, is not a file, and is empty

@@ -14,7 +14,8 @@ Labels come from PEEK's automatic recipe, here with the simulator's privileged s
 point tracker: the trajectory is split into sub-trajectories at gripper open/close events; for a frame
 at time t the path is the end-effector's projected positions from t to the end of its sub-trajectory,
 and the masking points are the points on objects that *move* during the episode (or, optionally, the
-sub-trajectory) plus the moving grippers, at their positions at time t. Static scene structure (the rack posts, the ring) is not a moving point, so PEEK masks it out;
+sub-trajectory) plus the moving grippers, at their positions at time t. Static scene structure (the rack
+posts, the ring) is not a moving point, so PEEK masks it out;
 that is the behaviour the paper's comparison is about, and nothing here adds it back.
 
 Two arms: PEEK's format has one gripper path. For bimanual frames we give one path per arm that moves
@@ -177,7 +178,9 @@ def peek_region(image_size: Sequence[int], mask_points: Any, half_size_px: int, 
     if shape == "square":
         # PEEK: img[y - r : y + r, x - r : x + r] around the integer pixel of each point
         for x, y in np.rint(px).astype(int):
-            keep[max(0, y - half_size_px) : max(0, y + half_size_px), max(0, x - half_size_px) : max(0, x + half_size_px)] = True
+            keep[
+                max(0, y - half_size_px) : max(0, y + half_size_px), max(0, x - half_size_px) : max(0, x + half_size_px)
+            ] = True
     elif shape == "disk":
         yy, xx = np.mgrid[0:h, 0:w]
         for x, y in px:
@@ -187,7 +190,9 @@ def peek_region(image_size: Sequence[int], mask_points: Any, half_size_px: int, 
     return keep
 
 
-def peek_mask(image: Any, mask_points: Any, half_size: float | None = None, style: PeekStyle = DEFAULT_PEEK_STYLE) -> Any:
+def peek_mask(
+    image: Any, mask_points: Any, half_size: float | None = None, style: PeekStyle = DEFAULT_PEEK_STYLE
+) -> Any:
     """Black out every pixel outside the regions around ``mask_points [K, 2]`` (normalized).
 
     ``half_size`` (fraction of ``min(H, W)``) overrides ``style.mask_half_size``. Returns the input's type.
@@ -225,7 +230,15 @@ def draw_peek_path(image: Any, path: Any, style: PeekStyle = DEFAULT_PEEK_STYLE)
     total = float(seg.sum())
     if px.shape[0] == 1 or total < 1e-6:
         c = style.path_color_end
-        cv2.circle(out, tuple(int(v) for v in _fixed(px[:1])[0, 0]), max(1, thick) << _SUBPIXEL_SHIFT, c, -1, cv2.LINE_8, _SUBPIXEL_SHIFT)
+        cv2.circle(
+            out,
+            tuple(int(v) for v in _fixed(px[:1])[0, 0]),
+            max(1, thick) << _SUBPIXEL_SHIFT,
+            c,
+            -1,
+            cv2.LINE_8,
+            _SUBPIXEL_SHIFT,
+        )
         return _like(out, ref)
     n = max(2, int(math.ceil(total / max(3.0 * thick, 4.0))) + 1)
     dense = resample_polyline(torch.from_numpy(px), n).numpy()
@@ -415,7 +428,9 @@ def episode_peek_labels(
 PEEK_KEYS = ("peek_paths", "peek_paths_len", "peek_mask", "peek_mask_len")  # the fields of pack_peek, stored per frame
 
 
-def pack_peek(prompts: Sequence[PeekPrompt], max_paths: int = 2, max_path_points: int = 8, max_mask_points: int = 16) -> dict[str, torch.Tensor]:
+def pack_peek(
+    prompts: Sequence[PeekPrompt], max_paths: int = 2, max_path_points: int = 8, max_mask_points: int = 16
+) -> dict[str, torch.Tensor]:
     """Fixed-size tensors for storing PEEK prompts beside an episode (zero padded).
 
     Keys: ``peek_paths [T, max_paths, max_path_points, 2]``, ``peek_paths_len [T, max_paths]``,
@@ -451,7 +466,13 @@ def unpack_peek(packed: Mapping[str, Any]) -> list[PeekPrompt]:
         mlen = _as_tensor(packed["peek_mask_len"], "peek_mask_len", torch.long)
     except KeyError as e:
         raise KeyError(f"packed PEEK prompts miss {e.args[0]!r}") from e
-    if paths.ndim != 4 or plen.shape != paths.shape[:2] or mask.ndim != 3 or mlen.shape != mask.shape[:1] or mask.shape[0] != paths.shape[0]:
+    if (
+        paths.ndim != 4
+        or plen.shape != paths.shape[:2]
+        or mask.ndim != 3
+        or mlen.shape != mask.shape[:1]
+        or mask.shape[0] != paths.shape[0]
+    ):
         raise ValueError("inconsistent packed PEEK shapes")
     if (plen < 0).any() or (plen > paths.shape[2]).any() or (mlen < 0).any() or (mlen > mask.shape[1]).any():
         raise ValueError("packed PEEK lengths out of range")
@@ -468,7 +489,11 @@ def draw_peek_batch(images: Any, packed: Mapping[str, Any], style: PeekStyle = D
     prompts = unpack_peek(packed)
     if len(prompts) != arr.shape[0]:
         raise ValueError(f"{arr.shape[0]} images but {len(prompts)} PEEK prompts")
-    out = np.stack([draw_peek(arr[i], prompts[i], None, style) for i in range(arr.shape[0])]) if len(prompts) else arr.copy()
+    out = (
+        np.stack([draw_peek(arr[i], prompts[i], None, style) for i in range(arr.shape[0])])
+        if len(prompts)
+        else arr.copy()
+    )
     return _like(out, ref)
 
 
@@ -478,7 +503,8 @@ def draw_peek_batch(images: Any, packed: Mapping[str, Any], style: PeekStyle = D
 
 # ASCII digits only: `\d` would also read fullwidth or Arabic-Indic digits (and float() would accept them)
 _FLOAT_PAIR_RE = re.compile(
-    r"\(\s*([0-9]{1,3}(?:\.[0-9]{1,6})?|\.[0-9]{1,6})\s*,\s*([0-9]{1,3}(?:\.[0-9]{1,6})?|\.[0-9]{1,6})\s*\)")
+    r"\(\s*([0-9]{1,3}(?:\.[0-9]{1,6})?|\.[0-9]{1,6})\s*,\s*([0-9]{1,3}(?:\.[0-9]{1,6})?|\.[0-9]{1,6})\s*\)"
+)
 
 
 def _ans_body(chunk: str) -> str | None:
@@ -490,6 +516,8 @@ def _ans_body(chunk: str) -> str | None:
         return None
     end = chunk.find("</ans>", start + 5)
     return None if end < 0 else chunk[start + 5 : end]
+
+
 _LIST_SEP_RE = re.compile(r"\s*,\s*")
 
 
@@ -560,7 +588,7 @@ def parse_peek(text: Any, max_points: int = 64) -> tuple[PeekPrompt, str | None]
         if mask.shape[0] > max_points or any(p.shape[0] > max_points for p in paths):
             return empty, f"more than {max_points} points"
         return PeekPrompt(paths=tuple(paths), mask_points=mask), None
-    except Exception as e:  # noqa: BLE001 - "never raises" on model output
+    except Exception as e:
         return empty, f"parser error: {type(e).__name__}"
 
 

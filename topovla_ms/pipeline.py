@@ -25,8 +25,19 @@ import yaml
 from topovla_ms.stages import Stage, StageOutcome, run_stages
 
 DEFAULT_CONFIG = "configs/quickstart.yaml"
-STAGE_NAMES = ("collect", "train_base", "augment", "train_vlm", "eval_vlm", "train_vla", "train_peek_vlm",
-               "train_peek_vla", "train_peek_vlm_dtrain", "train_peek_vla_dtrain", "evaluate")
+STAGE_NAMES = (
+    "collect",
+    "train_base",
+    "augment",
+    "train_vlm",
+    "eval_vlm",
+    "train_vla",
+    "train_peek_vlm",
+    "train_peek_vla",
+    "train_peek_vlm_dtrain",
+    "train_peek_vla_dtrain",
+    "evaluate",
+)
 TOP_LEVEL_KEYS = {"out_dir", "task", "seed", "jobs", *STAGE_NAMES}
 
 
@@ -113,8 +124,11 @@ def _stage_collect(section: dict, inputs: Mapping[str, Path], out: Path) -> dict
     summary = collect(cfg)
     if summary.total_successful == 0:
         raise RuntimeError(f"collection stored no successful episode of {summary.total_episodes}: nothing to train on")
-    return {"successful": summary.total_successful, "episodes": summary.total_episodes,
-            "episodes_per_minute": summary.episodes_per_minute}
+    return {
+        "successful": summary.total_successful,
+        "episodes": summary.total_episodes,
+        "episodes_per_minute": summary.episodes_per_minute,
+    }
 
 
 def _train(kind: str, section: dict, data_dirs: list[Path], out: Path, init_from: Path | None = None) -> dict:
@@ -134,8 +148,12 @@ def _train(kind: str, section: dict, data_dirs: list[Path], out: Path, init_from
         res = train_fn(run, init_from=init_from)
     else:
         res = train_fn(run, resume=True)
-    return {"step": res.step, "last_loss": res.last_loss, "checkpoint": str(res.checkpoint),
-            **({"init_from": str(init_from)} if init_from is not None else {})}
+    return {
+        "step": res.step,
+        "last_loss": res.last_loss,
+        "checkpoint": str(res.checkpoint),
+        **({"init_from": str(init_from)} if init_from is not None else {}),
+    }
 
 
 def _stage_train_base(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -146,8 +164,9 @@ def _stage_augment(section: dict, inputs: Mapping[str, Path], out: Path) -> dict
     from topovla_ms.augment import AugmentConfig, run_augment
     from topovla_ms.config import load_config
 
-    cfg = load_config(AugmentConfig, {**section, "out": str(out / "data"), "resume": True,
-                                      "policy": str(inputs["train_base"])})
+    cfg = load_config(
+        AugmentConfig, {**section, "out": str(out / "data"), "resume": True, "policy": str(inputs["train_base"])}
+    )
     return dict(run_augment(cfg))
 
 
@@ -163,8 +182,20 @@ def _training_sets(inputs: Mapping[str, Path]) -> list[Path]:
     return dirs
 
 
-HV_CONFIG_KEYS = {"task", "configurations", "seed", "share", "image_size", "mismatch_prob", "oracle_steps", "action_noise",
-                  "random_steps", "random_scale", "domain_randomization", "env_kwargs"}
+HV_CONFIG_KEYS = {
+    "task",
+    "configurations",
+    "seed",
+    "share",
+    "image_size",
+    "mismatch_prob",
+    "oracle_steps",
+    "action_noise",
+    "random_steps",
+    "random_scale",
+    "domain_randomization",
+    "env_kwargs",
+}
 
 
 def _stage_train_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -179,7 +210,9 @@ def _stage_train_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> di
         hv_cfg = dict(hv_cfg)
         unknown = set(hv_cfg) - HV_CONFIG_KEYS
         if unknown:
-            raise ValueError(f"train_vlm.hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}")
+            raise ValueError(
+                f"train_vlm.hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}"
+            )
         task = hv_cfg.pop("task")
         share = float(hv_cfg.pop("share", 0.25))
         n = int(hv_cfg.pop("configurations", 200))
@@ -207,8 +240,9 @@ def _stage_train_vla(section: dict, inputs: Mapping[str, Path], out: Path) -> di
     init = section.pop("init", "scratch")
     if init not in ("scratch", "base"):
         raise ValueError(f"train_vla.init must be 'scratch' or 'base', got {init!r}")
-    return _train("vla", section, _training_sets(inputs), out,
-                  init_from=inputs["train_base"] if init == "base" else None)
+    return _train(
+        "vla", section, _training_sets(inputs), out, init_from=inputs["train_base"] if init == "base" else None
+    )
 
 
 def _stage_train_peek_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
@@ -306,9 +340,15 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
         if name == "evaluate":
             section = {"task": cfg["task"], **section}
             methods = section.get("methods", ["base", "peek", "ours"])
-            deps = {"base": ["train_base"], "ours": ["train_vla", "train_vlm"], "ours-gt": ["train_vla"],
-                    "ours-noprompt": ["train_vla"], "peek": ["train_peek_vla", "train_peek_vlm"],
-                    "peek-train": ["train_peek_vla_dtrain", "train_peek_vlm_dtrain"], "oracle": []}
+            deps = {
+                "base": ["train_base"],
+                "ours": ["train_vla", "train_vlm"],
+                "ours-gt": ["train_vla"],
+                "ours-noprompt": ["train_vla"],
+                "peek": ["train_peek_vla", "train_peek_vlm"],
+                "peek-train": ["train_peek_vla_dtrain", "train_peek_vlm_dtrain"],
+                "oracle": [],
+            }
             need = sorted({d for m in methods for d in deps.get(m, [])}, key=STAGE_NAMES.index)
             missing = [d for d in need if d not in present]
             if missing:
@@ -334,8 +374,7 @@ def validate_stages(stages: list[Stage]) -> None:
     from topovla_ms.config import load_config
 
     if not stages:
-        raise ValueError("the pipeline config has no stage section; nothing to run "
-                         f"(stages: {', '.join(STAGE_NAMES)})")
+        raise ValueError(f"the pipeline config has no stage section; nothing to run (stages: {', '.join(STAGE_NAMES)})")
     for stage in stages:
         s = copy.deepcopy(dict(stage.section))
         try:
@@ -347,15 +386,24 @@ def validate_stages(stages: list[Stage]) -> None:
                 from topovla_ms.augment import AugmentConfig
 
                 load_config(AugmentConfig, {**s, "out": _VALIDATE_DIR, "resume": True, "policy": "oracle"})
-            elif stage.name in ("train_base", "train_vla", "train_peek_vla", "train_vlm", "train_peek_vlm",
-                                "train_peek_vla_dtrain", "train_peek_vlm_dtrain"):
+            elif stage.name in (
+                "train_base",
+                "train_vla",
+                "train_peek_vla",
+                "train_vlm",
+                "train_peek_vlm",
+                "train_peek_vla_dtrain",
+                "train_peek_vlm_dtrain",
+            ):
                 if stage.name == "train_vla" and s.pop("init", "scratch") not in ("scratch", "base"):
                     raise ValueError(f"init must be 'scratch' or 'base', got {stage.section['init']!r}")
                 hv_cfg = s.pop("hv_configurations", None)
                 if hv_cfg:
                     unknown = set(hv_cfg) - HV_CONFIG_KEYS
                     if unknown:
-                        raise ValueError(f"hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}")
+                        raise ValueError(
+                            f"hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}"
+                        )
                 s.setdefault("data", {})["dirs"] = [_VALIDATE_DIR]
                 s.setdefault("train", {})["output_dir"] = _VALIDATE_DIR
                 if stage.name in ("train_vlm", "train_peek_vlm", "train_peek_vlm_dtrain"):
@@ -382,9 +430,15 @@ def validate_stages(stages: list[Stage]) -> None:
             raise ValueError(f"pipeline section {stage.name!r}: {msg}") from None
 
 
-def run_pipeline(config: str | Path | Mapping[str, Any], *, out_dir: str | Path | None = None,
-                 only: list[str] | None = None, force: list[str] = (), jobs: int | None = None,
-                 seed: int | None = None) -> list[StageOutcome]:
+def run_pipeline(
+    config: str | Path | Mapping[str, Any],
+    *,
+    out_dir: str | Path | None = None,
+    only: list[str] | None = None,
+    force: list[str] = (),
+    jobs: int | None = None,
+    seed: int | None = None,
+) -> list[StageOutcome]:
     """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1);
     `seed`: the pipeline seed, overriding the config's (`topovla_ms.splits.apply_pipeline_seed`)."""
     cfg = resolve_config(config)
@@ -409,9 +463,12 @@ def run_pipeline(config: str | Path | Mapping[str, Any], *, out_dir: str | Path 
     for name in ("table2.json", "table2.md"):  # Table II per held-out set (`topovla tables` reads table2.json)
         if (root / "eval_vlm" / name).is_file():
             shutil.copy(root / "eval_vlm" / name, root / name)
-    (root / "timings.json").write_text(json.dumps(
-        {o.name: {"seconds": o.seconds, "skipped": o.skipped} for o in outcomes} | {"total": time.time() - t0},
-        indent=2))
+    (root / "timings.json").write_text(
+        json.dumps(
+            {o.name: {"seconds": o.seconds, "skipped": o.skipped} for o in outcomes} | {"total": time.time() - t0},
+            indent=2,
+        )
+    )
     return outcomes
 
 
@@ -421,13 +478,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", action="append", choices=STAGE_NAMES, help="run only this stage (repeatable)")
     p.add_argument("--force", action="append", default=[], choices=STAGE_NAMES, help="re-run this stage")
     p.add_argument("--jobs", type=int, help="stages run at once when independent (default: the config's jobs)")
-    p.add_argument("--seed", type=int, help="pipeline seed 0-9: other demonstrations, Algorithm 1 draws and "
-                                            "initialisations, same evaluation seeds (default: the config's seed)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="pipeline seed 0-9: other demonstrations, Algorithm 1 draws and "
+        "initialisations, same evaluation seeds (default: the config's seed)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    outcomes = run_pipeline(args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs,
-                            seed=args.seed)
+    outcomes = run_pipeline(
+        args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs, seed=args.seed
+    )
     print("\n[pipeline] stages:")
     for o in outcomes:
         state = "cached" if o.skipped else f"{o.seconds:.0f} s"

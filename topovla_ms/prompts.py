@@ -178,8 +178,11 @@ def intrinsic_from_fov(fov_y: float, image_size: Sequence[int]) -> torch.Tensor:
     return torch.tensor([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
 
 
-def look_at_extrinsic(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> torch.Tensor:
-    """World -> camera ``[R | t]`` (OpenCV: x right, y down, z forward) for a camera at ``eye`` looking at ``target``."""
+def look_at_extrinsic(
+    eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)
+) -> torch.Tensor:
+    """World -> camera ``[R | t]`` (OpenCV: x right, y down, z forward) for a camera at ``eye`` looking
+    at ``target``."""
     eye_t = torch.as_tensor(eye, dtype=torch.float64)
     fwd = torch.as_tensor(target, dtype=torch.float64) - eye_t
     if fwd.norm() < 1e-12:
@@ -220,7 +223,8 @@ class Camera:
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any], image_size: Sequence[int]) -> Camera:
-        """From ``env.unwrapped.scene_camera_params()`` or an episode's attrs (``camera_intrinsic`` / ``camera_extrinsic``)."""
+        """From ``env.unwrapped.scene_camera_params()`` or an episode's attrs (``camera_intrinsic`` /
+        ``camera_extrinsic``)."""
         for k_key, e_key in (("intrinsic_cv", "extrinsic_cv"), ("camera_intrinsic", "camera_extrinsic")):
             if k_key in params and e_key in params:
                 h, w = _check_image_size(image_size)
@@ -307,9 +311,11 @@ def resample_polyline(points: Any, n: int) -> torch.Tensor:
     lo, hi = idx - 1, idx
     c_lo, c_hi = cum.gather(-1, lo), cum.gather(-1, hi)
     span = c_hi - c_lo
-    t = torch.where(span > 0, (target - c_lo) / torch.where(span > 0, span, torch.ones_like(span)), torch.zeros_like(span))
+    t = torch.where(
+        span > 0, (target - c_lo) / torch.where(span > 0, span, torch.ones_like(span)), torch.zeros_like(span)
+    )
     t = t.clamp(0.0, 1.0).unsqueeze(-1)
-    gather = lambda i: p.gather(-2, i.unsqueeze(-1).expand(*i.shape, p.shape[-1]))  # noqa: E731
+    gather = lambda i: p.gather(-2, i.unsqueeze(-1).expand(*i.shape, p.shape[-1]))
     out = gather(lo) * (1 - t) + gather(hi) * t
     out[..., -1, :] = p[..., -1, :]  # exact end point despite float error
     return out
@@ -556,12 +562,16 @@ def _point_at_arclength(pts: np.ndarray, cum: np.ndarray, s: float) -> np.ndarra
     return pts[i - 1] * (1 - t) + pts[i] * t
 
 
-def _draw_arrow_coverage(cov: np.ndarray, pts: np.ndarray, thickness: int, head_len: float, half_angle: float, aa: bool) -> None:
+def _draw_arrow_coverage(
+    cov: np.ndarray, pts: np.ndarray, thickness: int, head_len: float, half_angle: float, aa: bool
+) -> None:
     """Polyline + filled arrowhead into a single-channel coverage mask (255 = fully covered)."""
     line_type = cv2.LINE_AA if aa else cv2.LINE_8
     if len(pts) == 1 or np.ptp(pts, axis=0).max() < 1e-9:  # a single point: a dot marks the target
         radius = max(2, int(round(1.2 * thickness)))
-        cv2.circle(cov, tuple(int(v) for v in _fixed(pts[:1])[0, 0]), radius * _SUBPIXEL, 255, -1, line_type, _SUBPIXEL_SHIFT)
+        cv2.circle(
+            cov, tuple(int(v) for v in _fixed(pts[:1])[0, 0]), radius * _SUBPIXEL, 255, -1, line_type, _SUBPIXEL_SHIFT
+        )
         return
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
@@ -665,10 +675,9 @@ def draw_prompt(image: Any, waypoints: Any, kind: int | PromptKind, style: Promp
     return _like(out, ref)
 
 
-def draw_prompts(
-    images: Any, waypoints: Any, lengths: Any, kinds: Any, style: PromptStyle = DEFAULT_STYLE
-) -> Any:
-    """Batched :func:`draw_prompt`: ``images [B, H, W, 3]``, ``waypoints [B, P, 2]`` (padded), ``lengths [B]``, ``kinds [B]``.
+def draw_prompts(images: Any, waypoints: Any, lengths: Any, kinds: Any, style: PromptStyle = DEFAULT_STYLE) -> Any:
+    """Batched :func:`draw_prompt`: ``images [B, H, W, 3]``, ``waypoints [B, P, 2]`` (padded), ``lengths [B]``,
+    ``kinds [B]``.
 
     Frames with length 0 are copied unchanged; a NONE frame with a non-zero length is an error (the data
     disagrees with itself).
@@ -762,7 +771,7 @@ def parse_waypoints(text: Any, max_points: int = 64) -> tuple[torch.Tensor, str 
         if (q < 0).any() or (q >= WAYPOINT_GRID).any():
             return empty_waypoints(), f"coordinate outside [0, {WAYPOINT_GRID})"
         return ((q + 0.5) / WAYPOINT_GRID).float(), None
-    except Exception as e:  # noqa: BLE001 - the contract is "never raises" on model output
+    except Exception as e:
         return empty_waypoints(), f"parser error: {type(e).__name__}"
 
 
@@ -790,16 +799,13 @@ def parse_hv(text: Any, max_abs: int = 99) -> tuple[int | None, str | None]:
         if abs(v) > max_abs:
             return None, f"h^v {v} outside [-{max_abs}, {max_abs}]"
         return v, None
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         return None, f"parser error: {type(e).__name__}"
 
 
 def hv_question(instruction: str) -> str:
     """User text of the VLM's first call f_hv (the image precedes it in the same turn)."""
-    return (
-        f"Task: {instruction}\n"
-        "What is the current virtual h-signature h^v of the scene? Answer as <hv>integer</hv>."
-    )
+    return f"Task: {instruction}\nWhat is the current virtual h-signature h^v of the scene? Answer as <hv>integer</hv>."
 
 
 def waypoint_question(instruction: str, hv: int, h_star: int) -> str:

@@ -58,8 +58,14 @@ class TrialResult:
 
 
 # trials.csv columns holding the per-update log, space-separated per update ("-" where not applicable)
-UPDATE_COLUMNS = {"update_steps": "step", "hv_true": "hv", "hv_valid": "hv_valid", "hv_pred": "hv_pred",
-                  "prompt_kind": "kind", "waypoint_error_px": "waypoint_error_px"}
+UPDATE_COLUMNS = {
+    "update_steps": "step",
+    "hv_true": "hv",
+    "hv_valid": "hv_valid",
+    "hv_pred": "hv_pred",
+    "prompt_kind": "kind",
+    "waypoint_error_px": "waypoint_error_px",
+}
 
 
 def _seq(updates: Sequence[dict], key: str) -> str:
@@ -160,8 +166,11 @@ def update_analysis(trials: Sequence[TrialResult], h_star: int | None = None) ->
         hs = h_star
         if hs is None:
             known = {t.h_star for t in ts if t.h_star is not None}
-            firsts = [t.updates[0]["hv"] for t in ts if t.updates and not t.mismatched_start
-                      and t.updates[0].get("hv") is not None]
+            firsts = [
+                t.updates[0]["hv"]
+                for t in ts
+                if t.updates and not t.mismatched_start and t.updates[0].get("hv") is not None
+            ]
             hs = known.pop() if len(known) == 1 else (max(set(firsts), key=firsts.count) if firsts else 0)
         acc = []
         for t in called:
@@ -192,18 +201,24 @@ def update_analysis(trials: Sequence[TrialResult], h_star: int | None = None) ->
             "accuracy_vs_success": {
                 "mean_accuracy_successful": sum(succ) / len(succ) if succ else float("nan"),
                 "mean_accuracy_failed": sum(fail) / len(fail) if fail else float("nan"),
-                "successful_trials": len(succ), "failed_trials": len(fail),
+                "successful_trials": len(succ),
+                "failed_trials": len(fail),
                 "success_all_calls_right": _rate(sum(t.success for t in clean), len(clean)),
                 "success_some_call_wrong": _rate(sum(t.success for t in wrong_trials), len(wrong_trials)),
             },
             "recovery": {
-                "wrong_calls": misses + alarms, "misses": misses, "false_alarms": alarms,
+                "wrong_calls": misses + alarms,
+                "misses": misses,
+                "false_alarms": alarms,
                 "next_call_right": _rate(next_right, with_next),
                 "trials_with_wrong_call": len(wrong_trials),
                 "mismatched_wrong_then_h_star": _rate(sum(t.reached_h_star for t in mm_wrong), len(mm_wrong)),
             },
-            "waypoint_error_px": {"n": len(errs), "mean": sum(errs) / len(errs) if errs else None,
-                                  "median": errs[len(errs) // 2] if errs else None},
+            "waypoint_error_px": {
+                "n": len(errs),
+                "mean": sum(errs) / len(errs) if errs else None,
+                "median": errs[len(errs) // 2] if errs else None,
+            },
         }
     return out
 
@@ -213,7 +228,11 @@ def _rate(k: int, n: int) -> dict:
 
 
 def _r(r: dict) -> str:
-    return "-" if not r["n"] else f"{100 * r['rate']:.0f} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}] ({r['k']}/{r['n']})"
+    return (
+        "-"
+        if not r["n"]
+        else f"{100 * r['rate']:.0f} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}] ({r['k']}/{r['n']})"
+    )
 
 
 def analysis_markdown(analysis: dict) -> str:
@@ -221,26 +240,42 @@ def analysis_markdown(analysis: dict) -> str:
     if not analysis:
         return ""
     f = lambda x: "-" if x is None or x != x else f"{100 * x:.0f}"
-    lines = ["", "**Does the VLM's h^v accuracy track success?** (per-trial accuracy over its valid calls)", "",
-             "| Method | mean accuracy, successful trials | mean accuracy, failed trials | success, all calls right "
-             "| success, some call wrong |", "|---|---|---|---|---|"]
+    lines = [
+        "",
+        "**Does the VLM's h^v accuracy track success?** (per-trial accuracy over its valid calls)",
+        "",
+        "| Method | mean accuracy, successful trials | mean accuracy, failed trials | success, all calls right "
+        "| success, some call wrong |",
+        "|---|---|---|---|---|",
+    ]
     for m, a in analysis.items():
         v = a["accuracy_vs_success"]
-        lines.append(f"| {METHOD_LABELS.get(m, m)} | {f(v['mean_accuracy_successful'])} ({v['successful_trials']}) | "
-                     f"{f(v['mean_accuracy_failed'])} ({v['failed_trials']}) | {_r(v['success_all_calls_right'])} | "
-                     f"{_r(v['success_some_call_wrong'])} |")
-    lines += ["", "**Does the loop recover after a wrong h^v call?**", "",
-              "| Method | wrong calls (misses / false alarms) | next call right | trials with a wrong call "
-              "| mismatched starts with a wrong call that reached h* | waypoint error px (mean / median, n) |",
-              "|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {METHOD_LABELS.get(m, m)} | {f(v['mean_accuracy_successful'])} ({v['successful_trials']}) | "
+            f"{f(v['mean_accuracy_failed'])} ({v['failed_trials']}) | {_r(v['success_all_calls_right'])} | "
+            f"{_r(v['success_some_call_wrong'])} |"
+        )
+    lines += [
+        "",
+        "**Does the loop recover after a wrong h^v call?**",
+        "",
+        "| Method | wrong calls (misses / false alarms) | next call right | trials with a wrong call "
+        "| mismatched starts with a wrong call that reached h* | waypoint error px (mean / median, n) |",
+        "|---|---|---|---|---|---|",
+    ]
     for m, a in analysis.items():
         r, w = a["recovery"], a["waypoint_error_px"]
         wp = "-" if not w["n"] else f"{w['mean']:.1f} / {w['median']:.1f} ({w['n']})"
-        lines.append(f"| {METHOD_LABELS.get(m, m)} | {r['wrong_calls']} ({r['misses']} / {r['false_alarms']}) | "
-                     f"{_r(r['next_call_right'])} | {r['trials_with_wrong_call']} | "
-                     f"{_r(r['mismatched_wrong_then_h_star'])} | {wp} |")
-    lines += ["", "A miss: h^v != h* but h* predicted (no correction drawn); a false alarm: h^v = h* but a "
-              "correction drawn. Waypoint error: against the oracle's next-subgoal arrow where a correction was due."]
+        lines.append(
+            f"| {METHOD_LABELS.get(m, m)} | {r['wrong_calls']} ({r['misses']} / {r['false_alarms']}) | "
+            f"{_r(r['next_call_right'])} | {r['trials_with_wrong_call']} | "
+            f"{_r(r['mismatched_wrong_then_h_star'])} | {wp} |"
+        )
+    lines += [
+        "",
+        "A miss: h^v != h* but h* predicted (no correction drawn); a false alarm: h^v = h* but a "
+        "correction drawn. Waypoint error: against the oracle's next-subgoal arrow where a correction was due.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -267,21 +302,36 @@ def markdown_tables(summaries: Sequence[MethodSummary], meta: dict | None = None
         lines += [split_line(meta), ""]
     lines += ["| Task | Method | Success | Trials |", "|---|---|---|---|"]
     for m in summaries:
-        lines.append(f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
-                     f"{_pct(m.success_rate, m.success_ci)} | {m.trials} |")
-    lines += ["", "**Closed-loop VLM h^v accuracy (%) over all calls** (Table II proper: `topovla eval-vlm`)", "",
-              "| Task | Method | h^v accuracy |", "|---|---|---|"]
+        lines.append(
+            f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
+            f"{_pct(m.success_rate, m.success_ci)} | {m.trials} |"
+        )
+    lines += [
+        "",
+        "**Closed-loop VLM h^v accuracy (%) over all calls** (Table II proper: `topovla eval-vlm`)",
+        "",
+        "| Task | Method | h^v accuracy |",
+        "|---|---|---|",
+    ]
     for m in summaries:
         if m.hv_accuracy == m.hv_accuracy:
-            lines.append(f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
-                         f"{_pct(m.hv_accuracy)} |")
-    lines += ["", "**Mismatched starts: task success and h^v-correction success (%), 95% CI**", "",
-              "| Task | Method | Success (mismatched) | h^v-correction success | Mismatched trials |",
-              "|---|---|---|---|---|"]
+            lines.append(
+                f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
+                f"{_pct(m.hv_accuracy)} |"
+            )
+    lines += [
+        "",
+        "**Mismatched starts: task success and h^v-correction success (%), 95% CI**",
+        "",
+        "| Task | Method | Success (mismatched) | h^v-correction success | Mismatched trials |",
+        "|---|---|---|---|---|",
+    ]
     for m in summaries:
-        lines.append(f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
-                     f"{_pct(m.mismatched_success_rate, m.mismatched_success_ci)} | "
-                     f"{_pct(m.correction_rate, m.correction_ci)} | {m.mismatched_trials} |")
+        lines.append(
+            f"| {TASK_LABELS.get(m.task, m.task)} | {METHOD_LABELS.get(m.method, m.method)} | "
+            f"{_pct(m.mismatched_success_rate, m.mismatched_success_ci)} | "
+            f"{_pct(m.correction_rate, m.correction_ci)} | {m.mismatched_trials} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -297,13 +347,17 @@ def bar_plot(summaries: Sequence[MethodSummary], path: str | Path) -> Path:
     for ax, task in zip(axes[0], tasks):
         ms = [m for m in summaries if m.task == task]
         xs = range(len(ms))
-        for off, key, ci_key, label in ((-0.2, "success_rate", "success_ci", "task success"),
-                                        (0.2, "correction_rate", "correction_ci", "h^v correction")):
+        for off, key, ci_key, label in (
+            (-0.2, "success_rate", "success_ci", "task success"),
+            (0.2, "correction_rate", "correction_ci", "h^v correction"),
+        ):
             vals = [getattr(m, key) for m in ms]
             cis = [getattr(m, ci_key) for m in ms]
             vals_ = [0.0 if v != v else 100 * v for v in vals]
-            err = [[0.0 if v != v else 100 * (v - c[0]) for v, c in zip(vals, cis)],
-                   [0.0 if v != v else 100 * (c[1] - v) for v, c in zip(vals, cis)]]
+            err = [
+                [0.0 if v != v else 100 * (v - c[0]) for v, c in zip(vals, cis)],
+                [0.0 if v != v else 100 * (c[1] - v) for v, c in zip(vals, cis)],
+            ]
             ax.bar([x + off for x in xs], vals_, width=0.4, yerr=err, capsize=3, label=label)
         ax.set_xticks(list(xs), [METHOD_LABELS.get(m.method, m.method) for m in ms], rotation=15)
         ax.set_ylim(0, 105)
@@ -345,8 +399,20 @@ def write_report(trials: Iterable[TrialResult], out_dir: str | Path, meta: dict 
     tmp = paths["json"].with_suffix(".json.tmp")
     analysis = update_analysis(trials)
     meta = dict(meta or {})
-    tmp.write_text(json.dumps(_json_safe({**meta, "summaries": [asdict(s) for s in summaries], "analysis": analysis,
-                                          "trials": [asdict(t) for t in trials]}), indent=2, allow_nan=False))
+    tmp.write_text(
+        json.dumps(
+            _json_safe(
+                {
+                    **meta,
+                    "summaries": [asdict(s) for s in summaries],
+                    "analysis": analysis,
+                    "trials": [asdict(t) for t in trials],
+                }
+            ),
+            indent=2,
+            allow_nan=False,
+        )
+    )
     tmp.replace(paths["json"])
     with open(paths["csv"], "w", newline="") as f:
         fields = [k for k in (asdict(trials[0]) if trials else {"method": 0}) if k != "updates"]

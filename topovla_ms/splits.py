@@ -68,8 +68,10 @@ def check_seeds(kind: str, split: str, seed: int, n: int) -> None:
     if split == "test" and not (lo <= seed and last <= hi):
         raise ValueError(f"{kind} split 'test' needs seeds in [{lo}, {hi}), got {seed}..{last - 1}")
     if split != "test" and seed < t_hi and last > t_lo:
-        raise ValueError(f"{kind} seeds {seed}..{last - 1} overlap the test block [{t_lo}, {t_hi}); "
-                         "label the run split 'test' or use other seeds")
+        raise ValueError(
+            f"{kind} seeds {seed}..{last - 1} overlap the test block [{t_lo}, {t_hi}); "
+            "label the run split 'test' or use other seeds"
+        )
 
 
 def split_of(kind: str, seed: int, n: int) -> str:
@@ -95,8 +97,9 @@ def shifted(stage: str, base: int, k: int, n: int) -> int:
     the stage's stride so that pipeline seeds never share an episode."""
     stride = PIPELINE_STRIDE[stage]
     if n > stride:
-        raise ValueError(f"{stage}: {n} seeds per pipeline seed exceed the block stride {stride} "
-                         f"(pipeline seeds would share starts)")
+        raise ValueError(
+            f"{stage}: {n} seeds per pipeline seed exceed the block stride {stride} (pipeline seeds would share starts)"
+        )
     return int(base) + stride * check_pipeline_seed(k)
 
 
@@ -129,8 +132,9 @@ def apply_pipeline_seed(stage: str, section: dict, k: int) -> dict:
         hv = s.get("hv_configurations")
         if hv and (k or "seed" in hv):  # pipeline seed 0 leaves an existing section (and its cache key) as it is
             hv = dict(hv)
-            hv["seed"] = shifted("hv_configurations", hv.get("seed", HV_CONFIGURATIONS_BLOCK[0]), k,
-                                 count(hv.get("configurations"), 200))
+            hv["seed"] = shifted(
+                "hv_configurations", hv.get("seed", HV_CONFIGURATIONS_BLOCK[0]), k, count(hv.get("configurations"), 200)
+            )
             s["hv_configurations"] = hv
     return s
 
@@ -139,16 +143,22 @@ def all_ranges() -> list[tuple[str, int, int]]:
     """Every env-seed range in use, as (name, lo, hi): the disjointness test checks these pairwise."""
     out = [(f"evaluate/{s}", *EVALUATE[s]) for s in SPLITS]
     out += [(f"eval_vlm/{s}", *EVAL_VLM[s]) for s in SPLITS]
-    out += [(f"evaluate/{s}/pad", EVALUATE[s][0] + PAD_OFFSET, EVALUATE[s][1] + PAD_OFFSET + MAX_NUM_ENVS)
-            for s in SPLITS]
+    out += [
+        (f"evaluate/{s}/pad", EVALUATE[s][0] + PAD_OFFSET, EVALUATE[s][1] + PAD_OFFSET + MAX_NUM_ENVS) for s in SPLITS
+    ]
     out += [("collect", *COLLECT_BLOCK), ("augment", *AUGMENT_BLOCK), ("hv_configurations", *HV_CONFIGURATIONS_BLOCK)]
     return out
 
 
 def describe(kind: str, split: str, seed: int, n: int) -> dict:
     """The split record every report carries; seeds outside the split's block (a unit test's) say 'custom'."""
-    return {"split": split if split_of(kind, seed, n) == split else "custom", "seed_kind": kind, "first_seed": int(seed), "last_seed": int(seed) + int(n) - 1,
-            "n": int(n)}
+    return {
+        "split": split if split_of(kind, seed, n) == split else "custom",
+        "seed_kind": kind,
+        "first_seed": int(seed),
+        "last_seed": int(seed) + int(n) - 1,
+        "n": int(n),
+    }
 
 
 def block_of(stage: str) -> tuple[int, int]:

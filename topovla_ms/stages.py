@@ -1,7 +1,8 @@
 """Cached, resumable stages: the mechanism under `topovla pipeline`.
 
 A stage's output folder holds `_stage.json` with a key: the hash of the stage's own config section and the
-keys and run ids of the stages it reads. A re-run skips a stage whose key matches and whose marker says `done`; a changed
+keys and run ids of the stages it reads. A re-run skips a stage whose key matches and whose marker says
+`done`; a changed
 config changes the key of that stage and, through the chain, of everything downstream. A stage writes into
 `<name>.partial/` and is renamed into place only when it finishes, so a crash never leaves a folder that
 looks complete; an interrupted stage with the same key finds its partial folder again and may resume in it
@@ -80,15 +81,28 @@ def _call_stage(fn: Callable, section: Any, inputs: Mapping[str, Path], partial:
     return summary, time.time() - t0
 
 
-def _finish(root: Path, stage: Stage, key: str, dep_keys: Mapping[str, str], partial: Path, summary: dict,
-            seconds: float) -> str:
+def _finish(
+    root: Path, stage: Stage, key: str, dep_keys: Mapping[str, str], partial: Path, summary: dict, seconds: float
+) -> str:
     run_id = uuid.uuid4().hex[:12]
     out = root / stage.name
     _repoint_summaries(partial, out)  # while _partial.json still marks the folder as resumable
     summary.update(json.loads(_repoint(json.dumps(summary, default=str), partial, out)))
-    (partial / MARKER).write_text(json.dumps(
-        {"stage": stage.name, "key": key, "run_id": run_id, "status": "done", "seconds": seconds,
-         "summary": summary, "deps": dict(dep_keys)}, indent=2, default=str))
+    (partial / MARKER).write_text(
+        json.dumps(
+            {
+                "stage": stage.name,
+                "key": key,
+                "run_id": run_id,
+                "status": "done",
+                "seconds": seconds,
+                "summary": summary,
+                "deps": dict(dep_keys),
+            },
+            indent=2,
+            default=str,
+        )
+    )
     (partial / "_partial.json").unlink()
     if out.exists():
         shutil.rmtree(out)
@@ -123,8 +137,15 @@ def _repoint_summaries(partial: Path, out: Path, max_bytes: int = 8 << 20) -> No
             os.replace(tmp, path)
 
 
-def run_stages(stages: Sequence[Stage], root: str | Path, *, only: Sequence[str] | None = None,
-               force: Sequence[str] = (), jobs: int = 1, log: Callable[[str], None] = print) -> list[StageOutcome]:
+def run_stages(
+    stages: Sequence[Stage],
+    root: str | Path,
+    *,
+    only: Sequence[str] | None = None,
+    force: Sequence[str] = (),
+    jobs: int = 1,
+    log: Callable[[str], None] = print,
+) -> list[StageOutcome]:
     """Run `stages` (each may depend only on earlier ones), skipping up-to-date ones.
 
     `only`: run these stages (their deps must already be done); `force`: re-run these even if cached;
@@ -175,13 +196,18 @@ def run_stages(stages: Sequence[Stage], root: str | Path, *, only: Sequence[str]
                 cached_key = key + "/" + str((marker or {}).get("run_id", ""))
                 selected = only is None or stage.name in only
                 if not selected or (up_to_date and stage.name not in force):
-                    if not selected and not up_to_date and any(stage.name in s.deps for s in stages
-                                                              if s.name in (only or [])):
+                    if (
+                        not selected
+                        and not up_to_date
+                        and any(stage.name in s.deps for s in stages if s.name in (only or []))
+                    ):
                         raise RuntimeError(f"stage {stage.name!r} is not done (or its config changed): run it first")
                     if selected:
                         log(f"[pipeline] {stage.name}: up to date ({key}), skipping")
                     keys[stage.name] = cached_key
-                    outcomes[stage.name] = StageOutcome(stage.name, out, key, True, 0.0, (marker or {}).get("summary", {}))
+                    outcomes[stage.name] = StageOutcome(
+                        stage.name, out, key, True, 0.0, (marker or {}).get("summary", {})
+                    )
                     continue
                 log(f"[pipeline] {stage.name}: running ({key})")
                 partial = _prepare_partial(root, stage.name, key, log)
@@ -203,7 +229,7 @@ def run_stages(stages: Sequence[Stage], root: str | Path, *, only: Sequence[str]
                     stage, key, partial = running.pop(fut)
                     try:
                         summary, seconds = fut.result()
-                    except BaseException as e:  # noqa: BLE001 - re-raised once the other stages are saved
+                    except BaseException as e:
                         log(f"[pipeline] {stage.name}: failed ({type(e).__name__}: {e})")
                         failure = failure or e
                         continue

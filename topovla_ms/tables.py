@@ -56,8 +56,13 @@ class Cell:
 
     def to_dict(self) -> dict:
         k, n, ci = self.pooled()
-        return {"mean": self.mean(), "spread": self.spread(), "seeds": len(self.rates), "per_seed": self.rates,
-                "pooled": {"k": k, "n": n, "ci95": list(ci)}}
+        return {
+            "mean": self.mean(),
+            "spread": self.spread(),
+            "seeds": len(self.rates),
+            "per_seed": self.rates,
+            "pooled": {"k": k, "n": n, "ci95": list(ci)},
+        }
 
     def text(self) -> str:
         if not self.rates:
@@ -98,16 +103,27 @@ def collect(root: str | Path) -> dict:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"no results folder {root}")
-    tasks = sorted((p for p in root.iterdir() if p.is_dir() and _seed_dirs(p)),
-                   key=lambda p: (TASK_ORDER.index(p.name) if p.name in TASK_ORDER else len(TASK_ORDER), p.name))
+    tasks = sorted(
+        (p for p in root.iterdir() if p.is_dir() and _seed_dirs(p)),
+        key=lambda p: (TASK_ORDER.index(p.name) if p.name in TASK_ORDER else len(TASK_ORDER), p.name),
+    )
     if not tasks:
         raise ValueError(f"{root} holds no <task>/seed<k>/ folders")
     out: dict[str, Any] = {}
     for task_dir in tasks:
         task = task_dir.name
-        entry: dict[str, Any] = {"pipeline_seeds": [], "split": None, "eval_seeds": None, "methods": [],
-                                 "success": {}, "mismatched_success": {}, "correction": {}, "table2": {},
-                                 "table2_split": None, "table2_label": None}
+        entry: dict[str, Any] = {
+            "pipeline_seeds": [],
+            "split": None,
+            "eval_seeds": None,
+            "methods": [],
+            "success": {},
+            "mismatched_success": {},
+            "correction": {},
+            "table2": {},
+            "table2_split": None,
+            "table2_label": None,
+        }
         for k, seed_dir in _seed_dirs(task_dir):
             data = _load_results(seed_dir)
             split = data.get("split", "unknown")
@@ -116,7 +132,9 @@ def collect(root: str | Path) -> dict:
             if entry["split"] is None:
                 entry["split"], entry["eval_seeds"] = split, seeds
             elif split != entry["split"]:
-                raise ValueError(f"{task}: pipeline seeds on different splits ({entry['split']} vs {split} in {seed_dir})")
+                raise ValueError(
+                    f"{task}: pipeline seeds on different splits ({entry['split']} vs {split} in {seed_dir})"
+                )
             elif seeds != entry["eval_seeds"]:
                 raise ValueError(f"{task}: {seed_dir} was evaluated on other seeds than the first pipeline seed")
             entry["pipeline_seeds"].append(k)
@@ -147,9 +165,16 @@ def collect(root: str | Path) -> dict:
 
 
 def _splits_line(data: dict, key: str = "split") -> str:
-    parts = [f"{TASK_LABELS.get(t, t)}: {e[key]} split, pipeline seeds {e['pipeline_seeds']}"
-             + (f", {len(e['eval_seeds'])} evaluation seeds from {e['eval_seeds'][0]}" if key == "split" and e["eval_seeds"] else "")
-             for t, e in data.items() if e.get(key)]
+    parts = [
+        f"{TASK_LABELS.get(t, t)}: {e[key]} split, pipeline seeds {e['pipeline_seeds']}"
+        + (
+            f", {len(e['eval_seeds'])} evaluation seeds from {e['eval_seeds'][0]}"
+            if key == "split" and e["eval_seeds"]
+            else ""
+        )
+        for t, e in data.items()
+        if e.get(key)
+    ]
     return "; ".join(parts) + "."
 
 
@@ -157,9 +182,15 @@ def table_one(data: dict) -> str:
     """Table I: task success (%), rows = methods, columns = tasks (the paper's layout)."""
     tasks = list(data)
     methods = list(dict.fromkeys(m for e in data.values() for m in e["methods"]))
-    lines = ["**Table I. Task success (%) in simulation: mean ± sd over pipeline seeds [pooled 95% Wilson CI] "
-             "seeds x trials**", "", _splits_line(data), "",
-             "| Method | " + " | ".join(TASK_LABELS.get(t, t) for t in tasks) + " |", "|---|" + "---|" * len(tasks)]
+    lines = [
+        "**Table I. Task success (%) in simulation: mean ± sd over pipeline seeds [pooled 95% Wilson CI] "
+        "seeds x trials**",
+        "",
+        _splits_line(data),
+        "",
+        "| Method | " + " | ".join(TASK_LABELS.get(t, t) for t in tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+    ]
     for m in methods:
         cells = [data[t]["success"].get(m, Cell()).text() for t in tasks]
         lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(cells) + " |")
@@ -174,9 +205,14 @@ def table_mismatched(data: dict) -> str:
         return ""
     methods = list(dict.fromkeys(m for t in tasks for m in data[t]["methods"]))
     head = " | ".join(f"{TASK_LABELS.get(t, t)}: task success | {TASK_LABELS.get(t, t)}: h^v corrected" for t in tasks)
-    lines = ["**Mismatched starts (h^v_0 != h*): task success and h^v-correction success (%), mean ± sd "
-             "[pooled 95% Wilson CI] seeds x mismatched trials** (a table of this project; the paper's Table III "
-             "is its hardware experiment)", "", f"| Method | {head} |", "|---|" + "---|---|" * len(tasks)]
+    lines = [
+        "**Mismatched starts (h^v_0 != h*): task success and h^v-correction success (%), mean ± sd "
+        "[pooled 95% Wilson CI] seeds x mismatched trials** (a table of this project; the paper's Table III "
+        "is its hardware experiment)",
+        "",
+        f"| Method | {head} |",
+        "|---|" + "---|---|" * len(tasks),
+    ]
     for m in methods:
         cells = []
         for t in tasks:
@@ -192,17 +228,27 @@ def table_two(data: dict) -> str:
     tasks = [t for t, e in data.items() if e["table2"]]
     if not tasks:
         return ""
-    classes = sorted({c for t in tasks for row in data[t]["table2"].values() for c in row if c != "all"},
-                     key=lambda c: int(c.split("=")[1]))
-    lines = ["**Table II. VLM h^v accuracy (%) on held-out sets: mean ± sd over pipeline seeds [pooled 95% Wilson CI] "
-             "seeds x frames**", "",
-             "; ".join(f"{TASK_LABELS.get(t, t)}: {data[t]['table2_split']} split, {data[t]['table2_label']}"
-                       for t in tasks) + ".", "",
-             "| Task | Set | all | " + " | ".join(classes) + " |", "|---|---|---|" + "---|" * len(classes)]
+    classes = sorted(
+        {c for t in tasks for row in data[t]["table2"].values() for c in row if c != "all"},
+        key=lambda c: int(c.split("=")[1]),
+    )
+    lines = [
+        "**Table II. VLM h^v accuracy (%) on held-out sets: mean ± sd over pipeline seeds [pooled 95% Wilson CI] "
+        "seeds x frames**",
+        "",
+        "; ".join(f"{TASK_LABELS.get(t, t)}: {data[t]['table2_split']} split, {data[t]['table2_label']}" for t in tasks)
+        + ".",
+        "",
+        "| Task | Set | all | " + " | ".join(classes) + " |",
+        "|---|---|---|" + "---|" * len(classes),
+    ]
     for t in tasks:
         for name, row in data[t]["table2"].items():
-            lines.append(f"| {TASK_LABELS.get(t, t)} | {SET_LABELS.get(name, name)} | {row['all'].text()} | "
-                         + " | ".join(row.get(c, Cell()).text() for c in classes) + " |")
+            lines.append(
+                f"| {TASK_LABELS.get(t, t)} | {SET_LABELS.get(name, name)} | {row['all'].text()} | "
+                + " | ".join(row.get(c, Cell()).text() for c in classes)
+                + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -210,9 +256,19 @@ def compose(root: str | Path) -> tuple[str, dict]:
     """(markdown of all tables, the same numbers as JSON-able data)."""
     data = collect(root)
     md = "\n".join(x for x in (table_one(data), table_mismatched(data), table_two(data)) if x)
-    as_json = {t: {k: ({m: c.to_dict() for m, c in v.items()} if k in ("success", "mismatched_success", "correction")
-                       else {s: {c: cell.to_dict() for c, cell in row.items()} for s, row in v.items()} if k == "table2"
-                       else v) for k, v in e.items()} for t, e in data.items()}
+    as_json = {
+        t: {
+            k: (
+                {m: c.to_dict() for m, c in v.items()}
+                if k in ("success", "mismatched_success", "correction")
+                else {s: {c: cell.to_dict() for c, cell in row.items()} for s, row in v.items()}
+                if k == "table2"
+                else v
+            )
+            for k, v in e.items()
+        }
+        for t, e in data.items()
+    }
     return md, as_json
 
 

@@ -71,7 +71,7 @@ def _as_points(x: Tensor, name: str) -> Tensor:
     if not isinstance(x, Tensor):
         try:
             x = torch.as_tensor(x)
-        except Exception as e:  # noqa: BLE001 - re-raised with context
+        except Exception as e:
             raise TypeError(f"{name} must be a tensor of shape [..., N, 3], got {type(x).__name__}") from e
     if x.ndim < 2 or x.shape[-1] != 3:
         raise ValueError(f"{name} must have shape [..., N, 3], got {tuple(x.shape)}")
@@ -331,9 +331,7 @@ def _dist2_from_planes(rr: Tensor, bb: Tensor, c: Tensor, f: Tensor, aa: Tensor,
     return grid.valid(d2).amin(dim=grid.env_dims).clamp_min_(0.0)
 
 
-def _run(
-    a: Tensor, b: Tensor, chunk_pairs: int, want_lk: bool, want_dist: bool
-) -> tuple[Tensor | None, Tensor | None]:
+def _run(a: Tensor, b: Tensor, chunk_pairs: int, want_lk: bool, want_dist: bool) -> tuple[Tensor | None, Tensor | None]:
     """Chunked driver over (env, segment-row) blocks; ``a [Ba, N, 3]``, ``b [Bb, M, 3]`` prepared."""
     B = max(a.shape[0], b.shape[0])
     N, M = a.shape[1], b.shape[1]
@@ -447,7 +445,16 @@ def _small_pairs(a, b, want_lk: bool, want_dist: bool, ops=_TorchOps):
     return lk, d2
 
 
-_NUMPY_CASTABLE = (torch.float64, torch.float32, torch.float16, torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8)
+_NUMPY_CASTABLE = (
+    torch.float64,
+    torch.float32,
+    torch.float16,
+    torch.int64,
+    torch.int32,
+    torch.int16,
+    torch.int8,
+    torch.uint8,
+)
 
 
 def _np64(x: Tensor) -> np.ndarray:
@@ -469,7 +476,9 @@ def _jit_ready() -> bool:
     return linking_jit.available()
 
 
-def _small_np(a: np.ndarray, b: np.ndarray, want_lk: bool, want_dist: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+def _small_np(
+    a: np.ndarray, b: np.ndarray, want_lk: bool, want_dist: bool
+) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The small-input kernel on numpy arrays: the compiled loop for float64 (both outputs, a few us),
     else the numpy whole-array kernel (~60 ops: ~0.1-0.3 ms at one env's size)."""
     if a.dtype == np.float64 and b.dtype == np.float64 and _jit_ready():
@@ -594,7 +603,7 @@ def _compiled_kernel(device_type: str, want_lk: bool, want_dist: bool):
         else:
             try:
                 _COMPILED[key] = torch.compile(_FUSED[(want_lk, want_dist)], dynamic=True)
-            except Exception as e:  # noqa: BLE001 - no compiler / unsupported platform
+            except Exception as e:
                 _disable_compiled(device_type, e)
     return _COMPILED.get(key)
 
@@ -607,7 +616,9 @@ def _disable_compiled(device_type: str, err: BaseException) -> None:
             _COMPILED[k] = None
     warnings.warn(
         f"topovla_ms.topology: torch.compile is unavailable on {device_type} ({type(err).__name__}: {err}); "
-        "using the eager kernels", RuntimeWarning, stacklevel=4,
+        "using the eager kernels",
+        RuntimeWarning,
+        stacklevel=4,
     )
 
 
@@ -655,16 +666,14 @@ def _dispatch(
         raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
     pairs = max(a.shape[0], b.shape[0]) * a.shape[1] * b.shape[1]
     a, b = _centred(a, b)
-    use = backend == "compiled" or (
-        backend == "auto" and a.device.type == "cpu" and pairs >= _AUTO_COMPILE_PAIRS
-    )
+    use = backend == "compiled" or (backend == "auto" and a.device.type == "cpu" and pairs >= _AUTO_COMPILE_PAIRS)
     if use:
         dev = a.device.type
         fn = _compiled_kernel(dev, want_lk, want_dist)
         if fn is not None:
             try:
                 out = _run_fused(fn, a, b, _resolve_chunk(chunk_pairs, a.device, True), want_lk, want_dist)
-            except Exception as e:  # noqa: BLE001 - a compiler failure on first use: fall back for good
+            except Exception as e:
                 if (dev, want_lk, want_dist) in _COMPILED_OK:
                     raise
                 _disable_compiled(dev, e)
@@ -874,8 +883,7 @@ class VirtualLoop:
         if len(traversal) != len(paths):
             seen = {n for n, _ in traversal}
             raise ValueError(
-                f"pairings form more than one loop: {sorted(seen)} close without "
-                f"{sorted(set(paths) - seen)}"
+                f"pairings form more than one loop: {sorted(seen)} close without {sorted(set(paths) - seen)}"
             )
         object.__setattr__(self, "paths", paths)
         object.__setattr__(self, "pairings", tuple((f"{p[0]}:{p[1]}", f"{q[0]}:{q[1]}") for p, q in pairs))

@@ -42,8 +42,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
 
-DATA_KEYS = {"dirs", "lerobot", "lerobot_share", "sources", "success_only", "draw_prompts", "stats_batches",
-             "scratch_dir", "max_waypoints", "prompts", "nominal_share", "stats"}
+DATA_KEYS = {
+    "dirs",
+    "lerobot",
+    "lerobot_share",
+    "sources",
+    "success_only",
+    "draw_prompts",
+    "stats_batches",
+    "scratch_dir",
+    "max_waypoints",
+    "prompts",
+    "nominal_share",
+    "stats",
+}
 
 
 def check_data_section(data: Mapping[str, Any]) -> None:
@@ -53,13 +65,16 @@ def check_data_section(data: Mapping[str, Any]) -> None:
         raise ValueError(f"unknown data keys {sorted(unknown)}; known: {sorted(DATA_KEYS)}")
     prompts = data.get("prompts", "ours")
     if prompts not in ("ours", "peek", "none"):
-        raise ValueError(f"data.prompts must be 'ours' (waypoint arrows), 'peek' (PEEK masks + paths) or 'none', "
-                         f"got {prompts!r}")
+        raise ValueError(
+            f"data.prompts must be 'ours' (waypoint arrows), 'peek' (PEEK masks + paths) or 'none', got {prompts!r}"
+        )
     if prompts != "ours" and data.get("lerobot"):
         raise ValueError("LeRobot recordings carry the images they were exported with; use them with prompts='ours'")
     if data.get("stats", "checkpoint") not in ("checkpoint", "data"):
-        raise ValueError(f"data.stats must be 'checkpoint' (a fine-tuned model keeps its checkpoint's normalisation "
-                         f"statistics) or 'data' (recomputed on this run's data), got {data.get('stats')!r}")
+        raise ValueError(
+            f"data.stats must be 'checkpoint' (a fine-tuned model keeps its checkpoint's normalisation "
+            f"statistics) or 'data' (recomputed on this run's data), got {data.get('stats')!r}"
+        )
     share = data.get("nominal_share")
     if share is not None and not (isinstance(share, (int, float)) and 0.0 < float(share) < 1.0):
         raise ValueError(f"data.nominal_share must be a number in (0, 1) or null, got {share!r}")
@@ -69,8 +84,9 @@ def _world_size() -> int:
     return int(os.environ.get("WORLD_SIZE", "1"))
 
 
-def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int,
-                   processor_from: Path | None = None):
+def build_vla_data(
+    model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int, processor_from: Path | None = None
+):
     """-> (sampler, processor, dataset description). Statistics come from ``processor_from`` (resume /
     fine-tune) when given, else from ``data.stats_batches`` sampled batches."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
@@ -86,13 +102,22 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     samplers, sizes, described = [], [], {}
     # when both kinds of data are given, each batch holds a fixed share of LeRobot rows
     share = data.get("lerobot_share")
-    counts = MixedSampler.split(batch_size, [1 - float(share), float(share)]) if dirs and lerobot and share is not None else [batch_size, batch_size]
+    counts = (
+        MixedSampler.split(batch_size, [1 - float(share), float(share)])
+        if dirs and lerobot and share is not None
+        else [batch_size, batch_size]
+    )
     if dirs:
         sources = data.get("sources")
         loader_cfg = LoaderConfig(
-            chunk_size=model_cfg.chunk_size, image_size=(size, size), batch_size=counts[0],
-            sources=tuple(sources) if sources else None, success_only=bool(data.get("success_only", True)),
-            draw_prompts=bool(data.get("draw_prompts", True)), seed=seed, scratch_dir=data.get("scratch_dir"),
+            chunk_size=model_cfg.chunk_size,
+            image_size=(size, size),
+            batch_size=counts[0],
+            sources=tuple(sources) if sources else None,
+            success_only=bool(data.get("success_only", True)),
+            draw_prompts=bool(data.get("draw_prompts", True)),
+            seed=seed,
+            scratch_dir=data.get("scratch_dir"),
             max_waypoints=int(data.get("max_waypoints", 16)),
             prompts=data.get("prompts", "ours"),  # peek: the loader packs PEEK labels and draws PEEK's images
         )
@@ -101,7 +126,10 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
             described.update(mix)
         else:
             buffer, info = build_replay_buffer(dirs, loader_cfg)
-        for name, have, want in (("state", info.state_dim, model_cfg.state_dim), ("action", info.action_dim, model_cfg.action_dim)):
+        for name, have, want in (
+            ("state", info.state_dim, model_cfg.state_dim),
+            ("action", info.action_dim, model_cfg.action_dim),
+        ):
             if have != want:
                 raise ValueError(f"dataset {name} dim {have} != model.{name}_dim {want}")
         instructions = list(info.instructions)
@@ -111,11 +139,18 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     if lerobot:
         import torch
 
-        extra = torch.cat([lerobot_frames(r, chunk_size=model_cfg.chunk_size, image_size=size,
-                                          instructions=instructions) for r in lerobot], 0)
+        extra = torch.cat(
+            [
+                lerobot_frames(r, chunk_size=model_cfg.chunk_size, image_size=size, instructions=instructions)
+                for r in lerobot
+            ],
+            0,
+        )
         if extra["state"].shape[1] != model_cfg.state_dim or extra["action_chunk"].shape[2] != model_cfg.action_dim:
-            raise ValueError(f"LeRobot data state/action dims {extra['state'].shape[1]}/{extra['action_chunk'].shape[2]} "
-                             f"!= model's {model_cfg.state_dim}/{model_cfg.action_dim}")
+            raise ValueError(
+                f"LeRobot data state/action dims {extra['state'].shape[1]}/{extra['action_chunk'].shape[2]} "
+                f"!= model's {model_cfg.state_dim}/{model_cfg.action_dim}"
+            )
         samplers.append(TensorDictSampler(extra, counts[1], seed))
         sizes.append(int(extra.batch_size[0]))
         described.update(lerobot_frames=int(extra.batch_size[0]))
@@ -133,8 +168,13 @@ def build_vla_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     else:
         n_stats = int(data.get("stats_batches", 16))
         state_stats, action_stats = Processor.compute_stats(sampler.sample() for _ in range(n_stats))
-        processor = Processor(size, instructions, HashTokenizer(model_cfg.text_vocab_size, model_cfg.text_max_len),
-                              state_stats, action_stats)
+        processor = Processor(
+            size,
+            instructions,
+            HashTokenizer(model_cfg.text_vocab_size, model_cfg.text_max_len),
+            state_stats,
+            action_stats,
+        )
     described["instructions"] = instructions
     return sampler, processor, described
 
@@ -155,7 +195,11 @@ def _nominal_mix(dirs: list, cfg: Any, share: float):
 
     allowed = set(cfg.sources or SOURCES)
     aug_sources = tuple(s for s in SOURCES if s != "nominal" and s in allowed)
-    has_aug = any(Dataset(d).stored(success_only=cfg.success_only, sources=aug_sources) for d in dirs) if aug_sources else False
+    has_aug = (
+        any(Dataset(d).stored(success_only=cfg.success_only, sources=aug_sources) for d in dirs)
+        if aug_sources
+        else False
+    )
     if "nominal" not in allowed or not has_aug:
         buffer, info = build_replay_buffer(dirs, cfg)
         return buffer, info, {"nominal_share": None}
@@ -163,13 +207,21 @@ def _nominal_mix(dirs: list, cfg: Any, share: float):
     nom, nom_info = build_replay_buffer(dirs, replace(cfg, sources=("nominal",), batch_size=n_nom))
     aug, aug_info = build_replay_buffer(dirs, replace(cfg, sources=aug_sources, batch_size=n_aug, seed=cfg.seed + 1))
     if list(nom_info.instructions) != list(aug_info.instructions):
-        raise ValueError(f"nominal and augmentation episodes carry different instructions ({nom_info.instructions} vs "
-                         f"{aug_info.instructions}); train them with data.nominal_share: null")
-    info = replace(nom_info, num_episodes=nom_info.num_episodes + aug_info.num_episodes,
-                   num_frames=nom_info.num_frames + aug_info.num_frames,
-                   episode_files=nom_info.episode_files + aug_info.episode_files)
-    return (MixedSampler([nom, aug], [share, 1.0 - share], cfg.batch_size), info,
-            {"nominal_share": share, "nominal_frames": nom_info.num_frames, "augment_frames": aug_info.num_frames})
+        raise ValueError(
+            f"nominal and augmentation episodes carry different instructions ({nom_info.instructions} vs "
+            f"{aug_info.instructions}); train them with data.nominal_share: null"
+        )
+    info = replace(
+        nom_info,
+        num_episodes=nom_info.num_episodes + aug_info.num_episodes,
+        num_frames=nom_info.num_frames + aug_info.num_frames,
+        episode_files=nom_info.episode_files + aug_info.episode_files,
+    )
+    return (
+        MixedSampler([nom, aug], [share, 1.0 - share], cfg.batch_size),
+        info,
+        {"nominal_share": share, "nominal_frames": nom_info.num_frames, "augment_frames": aug_info.num_frames},
+    )
 
 
 def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, TrainConfig]:
@@ -182,8 +234,10 @@ def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, T
     if spec(policy).kind != "vla":
         raise ValueError(f"policy {policy!r} is not a VLA")
     if policy != "native_vla":
-        raise ValueError(f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
-                         "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vla")
+        raise ValueError(
+            f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
+            "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vla"
+        )
     data = run.get("data") or {}
     check_data_section(data)
     if not data.get("dirs") and not data.get("lerobot"):
@@ -193,8 +247,9 @@ def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, T
     return policy, train_cfg
 
 
-def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None,
-              overwrite: bool = False) -> TrainResult:
+def train_vla(
+    run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None, overwrite: bool = False
+) -> TrainResult:
     """Train the VLA described by a run config (see `load_run_config`). An output folder that already
     holds a run is refused unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
     from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
@@ -218,13 +273,21 @@ def train_vla(run: Mapping[str, Any], *, resume: bool = False, init_from: str | 
         raise ValueError(f"train.batch_size {train_cfg.batch_size} not divisible by {_world_size()} ranks")
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, described = build_vla_data(
-        model_cfg, run["data"], train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from)
+        model_cfg, run["data"], train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from
+    )
     import torch
 
     torch.manual_seed(train_cfg.seed)  # the initial weights are the seed's: two runs of one config agree
     model = make_model(policy, model_cfg)
-    return train(model, sampler, train_cfg, processor=processor, resume=resume, init_from=init_from,
-                 extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described})
+    return train(
+        model,
+        sampler,
+        train_cfg,
+        processor=processor,
+        resume=resume,
+        init_from=init_from,
+        extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described},
+    )
 
 
 def apply_cli(run: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:

@@ -49,8 +49,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
 
-DATA_KEYS = {"dirs", "val_dirs", "val_samples", "sources", "success_only", "real_labels", "scratch_dir", "targets",
-             "balance", "hv_frames"}
+DATA_KEYS = {
+    "dirs",
+    "val_dirs",
+    "val_samples",
+    "sources",
+    "success_only",
+    "real_labels",
+    "scratch_dir",
+    "targets",
+    "balance",
+    "hv_frames",
+}
 HV_FRAME_KEYS = {"dirs", "share"}
 REAL_LABEL_KEYS = {"folder", "labels", "share", "instruction", "h_star"}
 
@@ -62,13 +72,17 @@ def check_data_section(data: Mapping[str, Any]) -> None:
         raise ValueError(f"unknown data keys {sorted(unknown)}; known: {sorted(DATA_KEYS)}")
     targets = data.get("targets", "waypoints")
     if targets not in ("waypoints", "peek"):
-        raise ValueError(f"data.targets must be 'waypoints' (h^v + our waypoints) or 'peek' (PEEK paths + "
-                         f"masking points), got {targets!r}")
+        raise ValueError(
+            f"data.targets must be 'waypoints' (h^v + our waypoints) or 'peek' (PEEK paths + "
+            f"masking points), got {targets!r}"
+        )
     if targets == "peek" and (data.get("real_labels") or data.get("val_dirs")):
         raise ValueError("data.real_labels and data.val_dirs apply to the h^v/waypoint VLM, not to PEEK targets")
     if data.get("balance") not in (None, "hv"):
-        raise ValueError(f"data.balance must be null (uniform frames) or 'hv' (every h^v class equally often), "
-                         f"got {data.get('balance')!r}")
+        raise ValueError(
+            f"data.balance must be null (uniform frames) or 'hv' (every h^v class equally often), "
+            f"got {data.get('balance')!r}"
+        )
     extra_share = 0.0
     hv_frames = data.get("hv_frames")
     if hv_frames:
@@ -87,28 +101,48 @@ def check_data_section(data: Mapping[str, Any]) -> None:
     if real:
         bad = set(real) - REAL_LABEL_KEYS
         if bad or not {"folder", "labels"} <= set(real):
-            raise ValueError(f"data.real_labels needs folder and labels (optional share, instruction, h_star); "
-                             f"got {sorted(real)}")
+            raise ValueError(
+                f"data.real_labels needs folder and labels (optional share, instruction, h_star); got {sorted(real)}"
+            )
         if not 0.0 < float(real.get("share", 0.05)) < 1.0:
             raise ValueError(f"data.real_labels.share must lie in (0, 1), got {real.get('share')}")
 
 
-def _buffer(dirs, size: int, batch_size: int, data: Mapping[str, Any], seed: int, model_cfg: Any,
-            balance: str | None = None):
+def _buffer(
+    dirs, size: int, batch_size: int, data: Mapping[str, Any], seed: int, model_cfg: Any, balance: str | None = None
+):
     """Unprompted frames (the VLM sees the raw observation); PEEK targets add the loader's packed PEEK labels.
     ``balance="hv"`` draws every h^v class equally often (validation buffers stay uniform)."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
 
     sources = data.get("sources")
     peek = data.get("targets", "waypoints") == "peek"
-    extra = dict(prompts="peek", peek_max_paths=model_cfg.max_paths, peek_max_path_points=model_cfg.max_path_points,
-                 peek_max_mask_points=model_cfg.max_mask_points) if peek else {}
-    return build_replay_buffer(dirs, LoaderConfig(
-        chunk_size=1, image_size=(size, size), batch_size=batch_size, draw_prompts=False,
-        sources=tuple(sources) if sources else None, success_only=bool(data.get("success_only", True)),
-        seed=seed, scratch_dir=data.get("scratch_dir"), max_waypoints=model_cfg.max_waypoints,
-        balance_key=balance, **extra,
-    ))
+    extra = (
+        dict(
+            prompts="peek",
+            peek_max_paths=model_cfg.max_paths,
+            peek_max_path_points=model_cfg.max_path_points,
+            peek_max_mask_points=model_cfg.max_mask_points,
+        )
+        if peek
+        else {}
+    )
+    return build_replay_buffer(
+        dirs,
+        LoaderConfig(
+            chunk_size=1,
+            image_size=(size, size),
+            batch_size=batch_size,
+            draw_prompts=False,
+            sources=tuple(sources) if sources else None,
+            success_only=bool(data.get("success_only", True)),
+            seed=seed,
+            scratch_dir=data.get("scratch_dir"),
+            max_waypoints=model_cfg.max_waypoints,
+            balance_key=balance,
+            **extra,
+        ),
+    )
 
 
 @torch.no_grad()
@@ -128,14 +162,18 @@ def vlm_metrics(model, processor, batch, image_hw: tuple[int, int]) -> dict[str,
         preds = model.predict_waypoints(inputs, hv_in, batch["h_star"])
         count_ok = torch.tensor([p.shape[0] for p in preds]) == n_true
         out[f"count_acc{suffix}"] = float(count_ok.float().mean())
-        errs = [((p - batch["waypoints"][i, : p.shape[0]].cpu()) * scale).norm(dim=-1).mean()
-                for i, p in enumerate(preds) if count_ok[i] and p.shape[0] > 0]
+        errs = [
+            ((p - batch["waypoints"][i, : p.shape[0]].cpu()) * scale).norm(dim=-1).mean()
+            for i, p in enumerate(preds)
+            if count_ok[i] and p.shape[0] > 0
+        ]
         out[f"waypoint_px{suffix}"] = float(torch.stack(errs).mean()) if errs else None  # none counted right
     return out
 
 
-def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int,
-                   processor_from: Path | None = None):
+def build_vlm_data(
+    model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int, processor_from: Path | None = None
+):
     """-> (sampler, processor, eval_fn or None, dataset description)."""
     from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, load_hv_frames, load_hv_labels
     from topovla_ms.learners.text import HashTokenizer
@@ -156,8 +194,10 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
 
         missing = [k for k in PEEK_KEYS if k not in buffer.sample().keys()]
         if missing:
-            raise ValueError(f"PEEK targets need the packed PEEK labels {list(PEEK_KEYS)} in the training "
-                             f"batches; the dataset's batches lack {missing}")
+            raise ValueError(
+                f"PEEK targets need the packed PEEK labels {list(PEEK_KEYS)} in the training "
+                f"batches; the dataset's batches lack {missing}"
+            )
     instructions = list(info.instructions)
     described: dict[str, Any] = {"episodes": info.num_episodes, "frames": info.num_frames}
     if data.get("balance"):
@@ -166,18 +206,28 @@ def build_vlm_data(model_cfg: Any, data: Mapping[str, Any], batch_size: int, see
     sampler: Any = buffer
     sources: list[Any] = [buffer, None, None]
     if real:
-        extra = load_hv_labels(real["folder"], real["labels"], image_size=size, instructions=instructions,
-                               hv_values=model_cfg.hv_values, default_instruction=real.get("instruction"),
-                               default_h_star=real.get("h_star"))
+        extra = load_hv_labels(
+            real["folder"],
+            real["labels"],
+            image_size=size,
+            instructions=instructions,
+            hv_values=model_cfg.hv_values,
+            default_instruction=real.get("instruction"),
+            default_h_star=real.get("h_star"),
+        )
         sources[1] = TensorDictSampler(extra, counts[1], seed)
         described.update(real_examples=int(extra.batch_size[0]), real_share=share)
     if hv_frames:
-        frames = load_hv_frames(hv_frames["dirs"], image_size=size, instructions=instructions,
-                                hv_values=model_cfg.hv_values)
+        frames = load_hv_frames(
+            hv_frames["dirs"], image_size=size, instructions=instructions, hv_values=model_cfg.hv_values
+        )
         sources[2] = TensorDictSampler(frames, counts[2], seed + 2)
         hv_counts = torch.unique(frames["hv"], return_counts=True)
-        described.update(hv_frames=int(frames.batch_size[0]), hv_frames_share=hv_share,
-                         hv_frames_classes={str(int(v)): int(c) for v, c in zip(*hv_counts)})
+        described.update(
+            hv_frames=int(frames.batch_size[0]),
+            hv_frames_share=hv_share,
+            hv_frames_classes={str(int(v)): int(c) for v, c in zip(*hv_counts)},
+        )
     if real or hv_frames:
         keep = [i for i, src in enumerate(sources) if src is not None]
         sampler = MixedSampler([sources[i] for i in keep], [shares[i] for i in keep], batch_size)
@@ -214,8 +264,12 @@ def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, d
     from topovla_ms.learners.factory import make_config, spec
 
     check_run_sections(run, where)
-    run = {**run, "data": dict(run.get("data") or {}), "model": dict(run.get("model") or {}),
-           "train": dict(run.get("train") or {})}
+    run = {
+        **run,
+        "data": dict(run.get("data") or {}),
+        "model": dict(run.get("model") or {}),
+        "train": dict(run.get("train") or {}),
+    }
     policy = run.get("policy", "native_vlm")
     targets = run["data"].get("targets")
     if policy == "native_peek_vlm" and targets is None:  # the PEEK VLM trains on PEEK targets
@@ -227,16 +281,19 @@ def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, d
     if spec(policy).kind != "vlm":
         raise ValueError(f"policy {policy!r} is not a VLM")
     if policy not in ("native_vlm", "native_peek_vlm"):
-        raise ValueError(f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
-                         "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vlm")
+        raise ValueError(
+            f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
+            "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vlm"
+        )
     check_data_section(run["data"])
     train_cfg = TrainConfig.from_dict(run["train"])
     make_config(policy, run["model"])
     return policy, run, train_cfg
 
 
-def train_vlm(run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None,
-              overwrite: bool = False) -> TrainResult:
+def train_vlm(
+    run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None, overwrite: bool = False
+) -> TrainResult:
     """Train the VLM described by a run config. An output folder that already holds a run is refused
     unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
     from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
@@ -258,11 +315,20 @@ def train_vlm(run: Mapping[str, Any], *, resume: bool = False, init_from: str | 
     model_cfg = make_config(policy, model_dict)
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, eval_fn, described = build_vlm_data(
-        model_cfg, run["data"], train_cfg.batch_size // world, train_cfg.seed + rank, proc_from)
+        model_cfg, run["data"], train_cfg.batch_size // world, train_cfg.seed + rank, proc_from
+    )
     torch.manual_seed(train_cfg.seed)  # the initial weights are the seed's: two runs of one config agree
     model = make_model(policy, model_cfg)
-    return train(model, sampler, train_cfg, processor=processor, eval_fn=eval_fn, resume=resume, init_from=init_from,
-                 extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described})
+    return train(
+        model,
+        sampler,
+        train_cfg,
+        processor=processor,
+        eval_fn=eval_fn,
+        resume=resume,
+        init_from=init_from,
+        extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described},
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -274,8 +340,11 @@ def run(args: argparse.Namespace) -> int:
     if args.real_images or args.real_labels:
         if not (args.real_images and args.real_labels):
             raise ValueError("--real-images and --real-labels go together")
-        cfg["data"]["real_labels"] = {**(cfg["data"].get("real_labels") or {}),
-                                      "folder": args.real_images, "labels": args.real_labels}
+        cfg["data"]["real_labels"] = {
+            **(cfg["data"].get("real_labels") or {}),
+            "folder": args.real_images,
+            "labels": args.real_labels,
+        }
     if args.output:
         cfg["train"]["output_dir"] = args.output
     if args.steps is not None:

@@ -60,9 +60,12 @@ class CPUVectorTaskEnv:
         self.instruction = str(cls.instruction)
         self.task_name = str(cls.task_name)
         self.device = torch.device("cpu")
-        self._max_episode_steps = cfg.env_kwargs.get("max_episode_steps", cfg.max_steps) or gym.spec(env_id).max_episode_steps
-        self.vec = gym.vector.AsyncVectorEnv([functools.partial(_make_one, cfg) for _ in range(self.num_envs)],
-                                             shared_memory=False, context=context)
+        self._max_episode_steps = (
+            cfg.env_kwargs.get("max_episode_steps", cfg.max_steps) or gym.spec(env_id).max_episode_steps
+        )
+        self.vec = gym.vector.AsyncVectorEnv(
+            [functools.partial(_make_one, cfg) for _ in range(self.num_envs)], shared_memory=False, context=context
+        )
         self.action_space = self.vec.action_space  # Box [B, 14]
 
     spec = None
@@ -80,8 +83,11 @@ class CPUVectorTaskEnv:
 
     @staticmethod
     def _info(info: dict) -> dict[str, torch.Tensor]:
-        return {k: torch.as_tensor(np.asarray(v)) for k, v in info.items() if not k.startswith("_")
-                and isinstance(v, np.ndarray) and v.dtype != object}
+        return {
+            k: torch.as_tensor(np.asarray(v))
+            for k, v in info.items()
+            if not k.startswith("_") and isinstance(v, np.ndarray) and v.dtype != object
+        }
 
     def reset(self, seed: int | Sequence[int] | None = None, options: dict | None = None):
         if seed is not None and np.isscalar(seed):

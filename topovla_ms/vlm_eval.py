@@ -44,9 +44,23 @@ DATASET_KIND = "vlm_configurations"  # manifest config "kind" of a sample_config
 GRIPPER_DIMS = (6, 13)  # flattened [left(7), right(7)] action: gripper commands are never noised
 PANDA_OPEN_WIDTH = 0.08  # m, both finger joints at their 0.04 limit
 # keys of the pipeline's `eval_vlm` section: sample_configurations' settings + what to evaluate
-EVAL_VLM_KEYS = {"task", "configurations", "seed", "image_size", "mismatch_prob", "oracle_steps", "action_noise",
-                 "random_steps", "random_scale", "domain_randomization", "env_kwargs", "data", "batch_size",
-                 "split", "sets"}
+EVAL_VLM_KEYS = {
+    "task",
+    "configurations",
+    "seed",
+    "image_size",
+    "mismatch_prob",
+    "oracle_steps",
+    "action_noise",
+    "random_steps",
+    "random_scale",
+    "domain_randomization",
+    "env_kwargs",
+    "data",
+    "batch_size",
+    "split",
+    "sets",
+}
 # how each Table II set drives the env from a reset before the frame is taken (SampleConfig.mode)
 MODES = ("random", "subgoal", "near_switch", "policy")
 # the extra held-out sets of the `eval_vlm.sets` section: their sampler defaults (overridable per set)
@@ -86,7 +100,8 @@ class SampleConfig:
     sim_backend: str = "physx_cpu"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     # how the state is reached (MODES): "random" (above: k oracle + r random steps), "subgoal" (the oracle until
-    # configuration i is inside the (i mod S)-th subgoal of its rollout, then k ~ U{0..oracle_steps} more), "near_switch" (a state
+    # configuration i is inside the (i mod S)-th subgoal of its rollout, then k ~ U{0..oracle_steps} more),
+    # "near_switch" (a state
     # within +-near_steps of the step where h^v changes along the oracle's rollout), "policy" (the VLA
     # `policy` in closed loop for t ~ U{0..max_steps} steps)
     mode: str = "random"
@@ -106,10 +121,13 @@ class SampleConfig:
         if self.mismatch_prob is not None and not 0.0 <= float(self.mismatch_prob) <= 1.0:
             raise ValueError(f"mismatch_prob must lie in [0, 1], got {self.mismatch_prob}")
         if self.oracle_steps < 0 or self.random_steps < 0:
-            raise ValueError(f"oracle_steps and random_steps must be >= 0, got {self.oracle_steps}, {self.random_steps}")
+            raise ValueError(
+                f"oracle_steps and random_steps must be >= 0, got {self.oracle_steps}, {self.random_steps}"
+            )
         if self.action_noise < 0 or not 0 <= self.random_scale <= 1:
-            raise ValueError(f"action_noise must be >= 0 and random_scale in [0, 1], got {self.action_noise}, "
-                             f"{self.random_scale}")
+            raise ValueError(
+                f"action_noise must be >= 0 and random_scale in [0, 1], got {self.action_noise}, {self.random_scale}"
+            )
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"image_size must be (H, W) with positive entries, got {self.image_size}")
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
@@ -119,15 +137,26 @@ class SampleConfig:
         if any(self.seed < hi and self.seed + self.n > lo for lo, hi in used):
             import warnings
 
-            warnings.warn(f"configuration seeds {self.seed}..{self.seed + self.n - 1} overlap the default collection, "
-                          "augmentation or evaluation seed ranges: the configurations may not be unseen", stacklevel=3)
+            warnings.warn(
+                f"configuration seeds {self.seed}..{self.seed + self.n - 1} overlap the default collection, "
+                "augmentation or evaluation seed ranges: the configurations may not be unseen",
+                stacklevel=3,
+            )
 
 
 def _make_env(cfg: SampleConfig):
     from topovla_ms.collect import CollectConfig, make_env
 
-    return make_env(CollectConfig(task=cfg.task, image_size=cfg.image_size, domain_randomization=cfg.domain_randomization,
-                                  sim_backend=cfg.sim_backend, env_kwargs=dict(cfg.env_kwargs), progress=False))
+    return make_env(
+        CollectConfig(
+            task=cfg.task,
+            image_size=cfg.image_size,
+            domain_randomization=cfg.domain_randomization,
+            sim_backend=cfg.sim_backend,
+            env_kwargs=dict(cfg.env_kwargs),
+            progress=False,
+        )
+    )
 
 
 def _make_oracle(env):
@@ -180,11 +209,23 @@ def sample_configurations(
 
     if isinstance(image_size, int):
         image_size = (image_size, image_size)
-    cfg = SampleConfig(task=task, n=int(n), seed=int(seed), image_size=tuple(image_size), mismatch_prob=mismatch_prob,
-                       oracle_steps=int(oracle_steps), action_noise=float(action_noise), random_steps=int(random_steps),
-                       random_scale=float(random_scale), domain_randomization=bool(domain_randomization),
-                       env_kwargs=dict(env_kwargs or {}), mode=str(mode), max_steps=int(max_steps),
-                       near_steps=int(near_steps), policy=str(policy) if policy else None)
+    cfg = SampleConfig(
+        task=task,
+        n=int(n),
+        seed=int(seed),
+        image_size=tuple(image_size),
+        mismatch_prob=mismatch_prob,
+        oracle_steps=int(oracle_steps),
+        action_noise=float(action_noise),
+        random_steps=int(random_steps),
+        random_scale=float(random_scale),
+        domain_randomization=bool(domain_randomization),
+        env_kwargs=dict(env_kwargs or {}),
+        mode=str(mode),
+        max_steps=int(max_steps),
+        near_steps=int(near_steps),
+        policy=str(policy) if policy else None,
+    )
     out = Path(out)
     key = {"kind": DATASET_KIND, **asdict(cfg)}
     for k_, v in _MODE_DEFAULTS.items():  # folders written before the modes existed keep their key
@@ -198,8 +239,10 @@ def sample_configurations(
     try:
         mismatch_ok = task_has_mismatched_starts(task)
         if cfg.mismatch_prob and not mismatch_ok:
-            raise ValueError(f"task {task!r} has no mismatched-start option; pass mismatch_prob=None (or 0) and "
-                             "use oracle_steps/random_steps to reach its other signatures")
+            raise ValueError(
+                f"task {task!r} has no mismatched-start option; pass mismatch_prob=None (or 0) and "
+                "use oracle_steps/random_steps to reach its other signatures"
+            )
         oracle = oracle_factory(env)
         vla = None
         if cfg.mode == "policy":
@@ -246,11 +289,28 @@ def sample_configurations(
                 if bool(torch.as_tensor(term).any() | torch.as_tensor(trunc).any()):
                     break
             # the configuration = observation 0; one clean oracle step makes it a well-formed episode
-            rec = EpisodeRecorder(env, task=task, source="nominal", record_env_states=True,
-                                  subgoal_names=list(getattr(oracle, "subgoal_names", [])))
-            rec.start(info, seeds=[s], reset_kwargs={"options": options} if options else {},
-                      episode_info=[{"configuration": i, "oracle_steps": k, "random_steps": r,
-                                            "mismatch": mismatch, "hv_at_reset": hv_reset, **extra}])
+            rec = EpisodeRecorder(
+                env,
+                task=task,
+                source="nominal",
+                record_env_states=True,
+                subgoal_names=list(getattr(oracle, "subgoal_names", [])),
+            )
+            rec.start(
+                info,
+                seeds=[s],
+                reset_kwargs={"options": options} if options else {},
+                episode_info=[
+                    {
+                        "configuration": i,
+                        "oracle_steps": k,
+                        "random_steps": r,
+                        "mismatch": mismatch,
+                        "hv_at_reset": hv_reset,
+                        **extra,
+                    }
+                ],
+            )
             action = oracle.act(env)
             _, reward, term, trunc, info = env.step(action)
             rec.step(action, info, term, trunc, reward=reward)
@@ -282,8 +342,17 @@ def _hv_of(info: Mapping) -> tuple[int, bool]:
     return int(torch.as_tensor(info["hv"]).reshape(-1)[0]), bool(torch.as_tensor(info["hv_valid"]).reshape(-1)[0])
 
 
-def _drive(env: Any, oracle: Any, cfg: SampleConfig, rng: np.random.Generator, i: int, info: dict, seed: int,
-           options: dict, vla: Any) -> tuple[dict, bool, dict]:
+def _drive(
+    env: Any,
+    oracle: Any,
+    cfg: SampleConfig,
+    rng: np.random.Generator,
+    i: int,
+    info: dict,
+    seed: int,
+    options: dict,
+    vla: Any,
+) -> tuple[dict, bool, dict]:
     """Drive the env from its reset to configuration `i`'s state by `cfg.mode`; returns (info, done, the
     episode-info fields that say how: subgoal / target step / ...)."""
     last = None
@@ -315,15 +384,26 @@ def _drive(env: Any, oracle: Any, cfg: SampleConfig, rng: np.random.Generator, i
             if done:
                 break
         if switch is None:  # no change (a nominal start): the last state, labelled as it is
-            return info, False, {"switch_step": None, "drive_steps": len(actions), "last_action": actions[-1] if actions else None}
+            return (
+                info,
+                False,
+                {"switch_step": None, "drive_steps": len(actions), "last_action": actions[-1] if actions else None},
+            )
         target = int(np.clip(switch + rng.integers(-cfg.near_steps, cfg.near_steps + 1), 0, len(actions)))
         _, info = env.reset(seed=seed, options=options)
         oracle.reset(env)
         for a in actions[:target]:
             _, _, _, _, info = env.step(a)
-        return info, False, {"switch_step": switch, "drive_steps": target,
-                             "side": "before" if target < switch else "after",
-                             "last_action": actions[target - 1] if target else None}
+        return (
+            info,
+            False,
+            {
+                "switch_step": switch,
+                "drive_steps": target,
+                "side": "before" if target < switch else "after",
+                "last_action": actions[target - 1] if target else None,
+            },
+        )
     # policy: pi_base in closed loop for t ~ U{0..max_steps} env steps (whole chunks, cut at t)
     from topovla_ms.policies import PolicyObservation
 
@@ -332,8 +412,9 @@ def _drive(env: Any, oracle: Any, cfg: SampleConfig, rng: np.random.Generator, i
     vla.reset()
     t, done = 0, False
     while t < target and not done:
-        obs = PolicyObservation(rgb=u.render_scene_rgb().cpu(), state=u.robot_state().float().cpu(),
-                                instruction=[u.instruction])
+        obs = PolicyObservation(
+            rgb=u.render_scene_rgb().cpu(), state=u.robot_state().float().cpu(), instruction=[u.instruction]
+        )
         chunk = vla.act(obs).clamp(-1, 1)
         for k in range(chunk.shape[1]):
             if t >= target:
@@ -376,7 +457,9 @@ def hv_metrics(true: Sequence[int], pred: Sequence[int]) -> dict:
     cm = np.zeros((len(labels), len(labels)), np.int64)
     np.add.at(cm, ([index[v] for v in t], [index[v] for v in p]), 1)
     out = _rate(int((t == p).sum()), t.size)
-    out["per_class"] = {str(c): _rate(int(((t == c) & (p == c)).sum()), int((t == c).sum())) for c in sorted(set(t.tolist()))}
+    out["per_class"] = {
+        str(c): _rate(int(((t == c) & (p == c)).sum()), int((t == c).sum())) for c in sorted(set(t.tolist()))
+    }
     out["confusion"] = {"labels": labels, "matrix": cm.tolist()}
     return out
 
@@ -393,8 +476,9 @@ def polyline_error_px(pred: torch.Tensor, true: torch.Tensor, image_hw: tuple[in
     return float((a - b).norm(dim=-1).mean())
 
 
-def _waypoint_summary(errors: list[float], kind_true: list[int], kind_pred: list[int], empty_mismatch: int,
-                      labelled: int) -> dict:
+def _waypoint_summary(
+    errors: list[float], kind_true: list[int], kind_pred: list[int], empty_mismatch: int, labelled: int
+) -> dict:
     e = np.asarray(errors, np.float64)
     kt, kp = np.asarray(kind_true, np.int64), np.asarray(kind_pred, np.int64)
     return {
@@ -468,7 +552,9 @@ def evaluate_vlm(
         vlm, ckpt_name = vlm_ckpt, type(vlm_ckpt).__name__
     t0 = time.perf_counter()
     hv_rows: dict[str, tuple[list[int], list[int]]] = {}  # task -> (true, pred), valid frames only
-    wp: dict[str, dict[str, list]] = {m: {"err": [], "kt": [], "kp": [], "empty": [0], "lab": [0]} for m in ("gt_hv", "chained")}
+    wp: dict[str, dict[str, list]] = {
+        m: {"err": [], "kt": [], "kp": [], "empty": [0], "lab": [0]} for m in ("gt_hv", "chained")
+    }
     frames = invalid = calls = 0
     for batch in _batches(_frames(dirs, every), batch_size):
         fr = [f for f, _ in batch]
@@ -519,10 +605,13 @@ def evaluate_vlm(
         "hv_invalid_frames": invalid,
         "hv": hv_metrics(all_t, all_p),
         "tasks": {task: hv_metrics(t, p) for task, (t, p) in sorted(hv_rows.items())},
-        "waypoints": {m: _waypoint_summary(a["err"], a["kt"], a["kp"], a["empty"][0], a["lab"][0])
-                      for m, a in wp.items()} if wp["gt_hv"]["kt"] else None,
+        "waypoints": {
+            m: _waypoint_summary(a["err"], a["kt"], a["kp"], a["empty"][0], a["lab"][0]) for m, a in wp.items()
+        }
+        if wp["gt_hv"]["kt"]
+        else None,
         "waypoint_metric": f"resampled-polyline distance ({resample_points} arc-length points), pixels of the "
-                           "recorded image",
+        "recorded image",
         "seconds": round(time.perf_counter() - t0, 3),
         "vlm_calls": calls,
     }
@@ -548,8 +637,10 @@ def markdown_table(result: Mapping) -> str:
     from topovla_ms.report import TASK_LABELS
 
     name = result["label"]
-    title = ("**Table II. VLM prediction accuracy (%) for the virtual h^v-signature on unseen configurations, "
-             "95% Wilson CI**")
+    title = (
+        "**Table II. VLM prediction accuracy (%) for the virtual h^v-signature on unseen configurations, "
+        "95% Wilson CI**"
+    )
     lines = [title, ""]
     if result.get("split"):
         sp = result["split"]
@@ -565,17 +656,28 @@ def markdown_table(result: Mapping) -> str:
             lines.append(f"| {TASK_LABELS.get(task, task)} | {c} | {_pct(r)} |")
     wp = result.get("waypoints")
     if wp:
-        lines += ["", f"**Waypoints ({result['waypoint_metric']})**", "",
-                  "| h^v fed to f_way | mean px | median px | measured / labelled | empty mismatch | prompt-kind accuracy |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"**Waypoints ({result['waypoint_metric']})**",
+            "",
+            "| h^v fed to f_way | mean px | median px | measured / labelled | empty mismatch | prompt-kind accuracy |",
+            "|---|---|---|---|---|---|",
+        ]
         for mode, label in (("gt_hv", "ground truth"), ("chained", "predicted (chained)")):
             w = wp[mode]
             fmt = lambda x: "-" if x is None else f"{x:.1f}"
-            lines.append(f"| {label} | {fmt(w['error_px_mean'])} | {fmt(w['error_px_median'])} | "
-                         f"{w['measured']} / {w['frames_with_waypoints']} | {w['empty_mismatch']} | "
-                         f"{_pct(w['prompt_kind'])} |")
-    lines += ["", (f"{result['frames']} frames ({result['hv_invalid_frames']} with invalid h^v labels not scored) "
-                   f"from {', '.join(result['data'])}; checkpoint {result['checkpoint']}.")]
+            lines.append(
+                f"| {label} | {fmt(w['error_px_mean'])} | {fmt(w['error_px_median'])} | "
+                f"{w['measured']} / {w['frames_with_waypoints']} | {w['empty_mismatch']} | "
+                f"{_pct(w['prompt_kind'])} |"
+            )
+    lines += [
+        "",
+        (
+            f"{result['frames']} frames ({result['hv_invalid_frames']} with invalid h^v labels not scored) "
+            f"from {', '.join(result['data'])}; checkpoint {result['checkpoint']}."
+        ),
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -632,8 +734,21 @@ def _nan_to_none(x: Any) -> Any:
 
 # ------------------------------------------------------------------------------------------ Table II sets
 
-SAMPLER_KEYS = {"configurations", "seed", "image_size", "mismatch_prob", "oracle_steps", "action_noise", "random_steps",
-                "random_scale", "domain_randomization", "env_kwargs", "mode", "max_steps", "near_steps"}
+SAMPLER_KEYS = {
+    "configurations",
+    "seed",
+    "image_size",
+    "mismatch_prob",
+    "oracle_steps",
+    "action_noise",
+    "random_steps",
+    "random_scale",
+    "domain_randomization",
+    "env_kwargs",
+    "mode",
+    "max_steps",
+    "near_steps",
+}
 
 
 def recipe_label(vlm_dir: str | Path) -> str:
@@ -644,10 +759,20 @@ def recipe_label(vlm_dir: str | Path) -> str:
     return "paper recipe: D_train only"
 
 
-def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = "val",
-             reset: Mapping[str, Any] | None = None, sets: Mapping[str, Mapping[str, Any] | None] | None = None,
-             data: Sequence[str | Path] = (), batch_size: int = 32, policy: str | Path | None = None,
-             label: str | None = None, progress: bool = False) -> dict:
+def run_sets(
+    vlm: str | Path | Any,
+    task: str,
+    out: str | Path,
+    *,
+    split: str = "val",
+    reset: Mapping[str, Any] | None = None,
+    sets: Mapping[str, Mapping[str, Any] | None] | None = None,
+    data: Sequence[str | Path] = (),
+    batch_size: int = 32,
+    policy: str | Path | None = None,
+    label: str | None = None,
+    progress: bool = False,
+) -> dict:
     """Table II on `split`: the reset-state set (`reset`: sample_configurations settings, as before) and the
     held-out `sets` (names in `SET_DEFAULTS`, each `{configurations: n, ...overrides}`), each sampled into
     `out/<set>/configs` from its own seed sub-block (`splits.first_seed("eval_vlm", split, set)`) and scored
@@ -658,8 +783,9 @@ def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = 
     envs: dict[str, Any] = {}  # sets with the same env settings share one env (building one costs ~30 s)
 
     def env_factory(c: SampleConfig) -> Any:
-        key = json.dumps([c.task, c.image_size, c.domain_randomization, c.sim_backend, c.env_kwargs],
-                         sort_keys=True, default=str)
+        key = json.dumps(
+            [c.task, c.image_size, c.domain_randomization, c.sim_backend, c.env_kwargs], sort_keys=True, default=str
+        )
         if key not in envs:
             envs[key] = _make_env(c)
         return envs[key]
@@ -670,9 +796,21 @@ def run_sets(vlm: str | Path | Any, task: str, out: str | Path, *, split: str = 
     finally:
         for env in envs.values():
             env.close()
-    table = {"split": split, "task": task, "label": label or results["reset"]["label"],
-             "sets": {k: {"split": v["split"], "frames": v["frames"], "hv_invalid_frames": v["hv_invalid_frames"],
-                          "hv": v["hv"], "tasks": v["tasks"]} for k, v in results.items()}}
+    table = {
+        "split": split,
+        "task": task,
+        "label": label or results["reset"]["label"],
+        "sets": {
+            k: {
+                "split": v["split"],
+                "frames": v["frames"],
+                "hv_invalid_frames": v["hv_invalid_frames"],
+                "hv": v["hv"],
+                "tasks": v["tasks"],
+            }
+            for k, v in results.items()
+        },
+    }
     from topovla_ms.data.format import atomic_write_json
 
     atomic_write_json(out / "table2.json", _nan_to_none(table))
@@ -691,14 +829,25 @@ def _run_plan(plan, vlm, task, out, split, data, batch_size, policy, label, prog
         seed = int(cfg.pop("seed", first))
         splits.check_seeds("eval_vlm", split, seed, n)
         if first <= seed < first + splits.VLM_SET_WIDTH and seed + n > first + splits.VLM_SET_WIDTH:
-            raise ValueError(f"eval_vlm set {name!r}: {n} configurations from {seed} overflow the set's seed "
-                             f"sub-block (at most {splits.VLM_SET_WIDTH} per set)")
+            raise ValueError(
+                f"eval_vlm set {name!r}: {n} configurations from {seed} overflow the set's seed "
+                f"sub-block (at most {splits.VLM_SET_WIDTH} per set)"
+            )
         jobs.append((name, cfg, n, seed))
     for name, cfg, n, seed in jobs:
         cfg.setdefault("mismatch_prob", default_mismatch_prob(task))
         folder = out / "configs" if name == "reset" else out / name / "configs"
-        configs = sample_configurations(task, n, seed, out=folder, progress=progress, env_factory=env_factory,
-                                        close_env=False, policy=policy if cfg.get("mode") == "policy" else None, **cfg)
+        configs = sample_configurations(
+            task,
+            n,
+            seed,
+            out=folder,
+            progress=progress,
+            env_factory=env_factory,
+            close_env=False,
+            policy=policy if cfg.get("mode") == "policy" else None,
+            **cfg,
+        )
         dirs = [configs, *data] if name == "reset" else [configs]
         res = evaluate_vlm(vlm, dirs, batch_size=batch_size, label=label)
         res["split"] = splits.describe("eval_vlm", split, seed, n)
@@ -707,8 +856,9 @@ def _run_plan(plan, vlm, task, out, split, data, batch_size, policy, label, prog
         write_outputs(res, out if name == "reset" else out / name)
 
 
-def set_plan(task: str, reset: Mapping[str, Any] | None, sets: Mapping[str, Any] | None, *,
-             has_policy: bool = True) -> dict[str, dict[str, Any]]:
+def set_plan(
+    task: str, reset: Mapping[str, Any] | None, sets: Mapping[str, Any] | None, *, has_policy: bool = True
+) -> dict[str, dict[str, Any]]:
     """The sets `run_sets` samples, with their defaults filled in; unknown sets / keys are errors here,
     before any sampling (and in the preset tests, before any run)."""
     plan: dict[str, dict[str, Any]] = {"reset": dict(reset or {})}
@@ -727,20 +877,31 @@ def set_plan(task: str, reset: Mapping[str, Any] | None, sets: Mapping[str, Any]
     return plan
 
 
-SET_LABELS = {"reset": "reset states", "oracle": "oracle rollouts (every subgoal)", "rollout": "pi_base closed-loop frames",
-              "dr": "domain-randomized", "near_post": "near the post (just inside / outside the gate)"}
+SET_LABELS = {
+    "reset": "reset states",
+    "oracle": "oracle rollouts (every subgoal)",
+    "rollout": "pi_base closed-loop frames",
+    "dr": "domain-randomized",
+    "near_post": "near the post (just inside / outside the gate)",
+}
 
 
 def sets_markdown(table: Mapping) -> str:
     """Table II per set and per true class, the split and the VLM's recipe stated."""
-    lines = [f"**Table II. VLM h^v accuracy (%) per held-out set and true class, 95% Wilson CI** "
-             f"(split: {table['split']}; {table['label']})", "",
-             "| Set | all | " + " | ".join(f"h^v = {c}" for c in _classes(table)) + " |",
-             "|---|---|" + "---|" * len(_classes(table))]
+    lines = [
+        f"**Table II. VLM h^v accuracy (%) per held-out set and true class, 95% Wilson CI** "
+        f"(split: {table['split']}; {table['label']})",
+        "",
+        "| Set | all | " + " | ".join(f"h^v = {c}" for c in _classes(table)) + " |",
+        "|---|---|" + "---|" * len(_classes(table)),
+    ]
     for name, r in table["sets"].items():
         per = r["hv"]["per_class"]
-        lines.append(f"| {SET_LABELS.get(name, name)} | {_pct(r['hv'])} | "
-                     + " | ".join(_pct(per.get(c)) for c in _classes(table)) + " |")
+        lines.append(
+            f"| {SET_LABELS.get(name, name)} | {_pct(r['hv'])} | "
+            + " | ".join(_pct(per.get(c)) for c in _classes(table))
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -748,8 +909,9 @@ def _classes(table: Mapping) -> list[str]:
     return sorted({c for r in table["sets"].values() for c in r["hv"]["per_class"]}, key=int)
 
 
-def run_eval_vlm_section(section: Mapping[str, Any], vlm_dir: str | Path, out: str | Path,
-                         policy: str | Path | None = None) -> dict:
+def run_eval_vlm_section(
+    section: Mapping[str, Any], vlm_dir: str | Path, out: str | Path, policy: str | Path | None = None
+) -> dict:
     """The pipeline's `eval_vlm` stage: `split`, the reset set's sampler settings at the top level (as
     before), `sets` (the held-out sets), `data`, `batch_size`."""
     s = dict(section)
@@ -759,12 +921,28 @@ def run_eval_vlm_section(section: Mapping[str, Any], vlm_dir: str | Path, out: s
     task, split = s.pop("task"), str(s.pop("split", "val"))
     data, batch_size = [Path(d) for d in s.pop("data", [])], int(s.pop("batch_size", 32))
     sets = s.pop("sets", None) or {}
-    table = run_sets(vlm_dir, task, out, split=split, reset=s, sets=sets, data=data, batch_size=batch_size,
-                     policy=policy, label=recipe_label(vlm_dir), progress=True)
+    table = run_sets(
+        vlm_dir,
+        task,
+        out,
+        split=split,
+        reset=s,
+        sets=sets,
+        data=data,
+        batch_size=batch_size,
+        policy=policy,
+        label=recipe_label(vlm_dir),
+        progress=True,
+    )
     reset = table["sets"]["reset"]
-    return {"split": split, "hv_accuracy": reset["hv"]["accuracy"], "hv_ci95": reset["hv"]["ci95"],
-            "frames": reset["frames"], "sets": {k: v["hv"]["accuracy"] for k, v in table["sets"].items()},
-            "report": str(Path(out) / "table2.md")}
+    return {
+        "split": split,
+        "hv_accuracy": reset["hv"]["accuracy"],
+        "hv_ci95": reset["hv"]["ci95"],
+        "frames": reset["frames"],
+        "sets": {k: v["hv"]["accuracy"] for k, v in table["sets"].items()},
+        "report": str(Path(out) / "table2.md"),
+    }
 
 
 # ------------------------------------------------------------------------------------------ CLI
@@ -775,15 +953,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", nargs="+", default=[], help="dataset folders to evaluate on (e.g. held-out augmentation)")
     p.add_argument("--task", help="also sample --configurations unseen configurations of this task")
     p.add_argument("--configurations", type=int, default=100, help="how many (default: %(default)s, as the paper)")
-    p.add_argument("--split", choices=("val", "test"), default="val",
-                   help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)")
-    p.add_argument("--sets", nargs="*", default=[], choices=sorted(SET_DEFAULTS),
-                   help="also these held-out Table II sets (--configurations each), beside the reset states")
+    p.add_argument(
+        "--split",
+        choices=("val", "test"),
+        default="val",
+        help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)",
+    )
+    p.add_argument(
+        "--sets",
+        nargs="*",
+        default=[],
+        choices=sorted(SET_DEFAULTS),
+        help="also these held-out Table II sets (--configurations each), beside the reset states",
+    )
     p.add_argument("--policy", help="pi_base checkpoint (for the rollout set)")
     p.add_argument("--seed", type=int, default=None, help="first seed of the reset set (default: the split's)")
     p.add_argument("--image-size", type=int, nargs=2, default=(224, 224), metavar=("H", "W"))
-    p.add_argument("--mismatch-prob", type=float, default=None,
-                   help="share of mismatched starts (default: 0.5 where the task has them, else none)")
+    p.add_argument(
+        "--mismatch-prob",
+        type=float,
+        default=None,
+        help="share of mismatched starts (default: 0.5 where the task has them, else none)",
+    )
     p.add_argument("--oracle-steps", type=int, default=0, help="up to this many noised oracle steps per configuration")
     p.add_argument("--action-noise", type=float, default=0.1, help="std of the noise on oracle arm commands")
     p.add_argument("--random-steps", type=int, default=0, help="up to this many random steps per configuration")
@@ -813,15 +1004,33 @@ def run(args: argparse.Namespace) -> int:
 
     dirs = list(args.data)
     if args.task and args.sets:
-        reset = {"configurations": args.configurations, "image_size": tuple(args.image_size),
-                 "oracle_steps": args.oracle_steps, "action_noise": args.action_noise, "random_steps": args.random_steps,
-                 "random_scale": args.random_scale, "domain_randomization": args.domain_randomization}
+        reset = {
+            "configurations": args.configurations,
+            "image_size": tuple(args.image_size),
+            "oracle_steps": args.oracle_steps,
+            "action_noise": args.action_noise,
+            "random_steps": args.random_steps,
+            "random_scale": args.random_scale,
+            "domain_randomization": args.domain_randomization,
+        }
         for k, v in (("seed", args.seed), ("mismatch_prob", args.mismatch_prob)):
             if v is not None:
                 reset[k] = v
-        sets = {name: {"configurations": args.configurations, "image_size": tuple(args.image_size)} for name in args.sets}
-        table = run_sets(args.vlm, args.task, args.out, split=args.split, reset=reset, sets=sets, data=dirs,
-                         batch_size=args.batch_size, policy=args.policy, progress=True)
+        sets = {
+            name: {"configurations": args.configurations, "image_size": tuple(args.image_size)} for name in args.sets
+        }
+        table = run_sets(
+            args.vlm,
+            args.task,
+            args.out,
+            split=args.split,
+            reset=reset,
+            sets=sets,
+            data=dirs,
+            batch_size=args.batch_size,
+            policy=args.policy,
+            progress=True,
+        )
         print(sets_markdown(table), end="")
         print(f"written to {args.out}/table2.json, table2.md (and one folder per set)")
         return 0
@@ -829,11 +1038,22 @@ def run(args: argparse.Namespace) -> int:
         mp = args.mismatch_prob if args.mismatch_prob is not None else default_mismatch_prob(args.task)
         seed = args.seed if args.seed is not None else splits.first_seed("eval_vlm", args.split)
         splits.check_seeds("eval_vlm", args.split, seed, args.configurations)
-        dirs.append(sample_configurations(args.task, args.configurations, seed, tuple(args.image_size), mp,
-                                          out=Path(args.out) / "configs" / args.task, oracle_steps=args.oracle_steps,
-                                          action_noise=args.action_noise, random_steps=args.random_steps,
-                                          random_scale=args.random_scale,
-                                          domain_randomization=args.domain_randomization, progress=True))
+        dirs.append(
+            sample_configurations(
+                args.task,
+                args.configurations,
+                seed,
+                tuple(args.image_size),
+                mp,
+                out=Path(args.out) / "configs" / args.task,
+                oracle_steps=args.oracle_steps,
+                action_noise=args.action_noise,
+                random_steps=args.random_steps,
+                random_scale=args.random_scale,
+                domain_randomization=args.domain_randomization,
+                progress=True,
+            )
+        )
     if not dirs:
         raise ValueError("nothing to evaluate: give --data folders and/or --task")
     res = evaluate_vlm(args.vlm, dirs, batch_size=args.batch_size)

@@ -197,7 +197,7 @@ def tiny_backbone(width: int = 64, expert_width: int = 32, depth: int = 2, heads
             v.hidden_size, v.intermediate_size, v.num_hidden_layers, v.num_attention_heads = 32, 64, 2, 2
             v.patch_size = 16
             v.projection_dim = config.text_config.hidden_size
-            config._vocab_size = vocab  # noqa: SLF001 - PaliGemma keeps its vocabulary size here
+            config._vocab_size = vocab
             config.text_config.vocab_size = vocab
             return orig_pg(config=config)
 
@@ -441,7 +441,7 @@ class LeRobotPiPolicy(nn.Module):
         """Flow-matching loss (pi0's) averaged over the real (non-padded) chunk steps and action dims."""
         lb = self._pre(self.to_lerobot_batch(batch))
         p = self.policy
-        images, img_masks = p._preprocess_images(lb)  # noqa: SLF001 - LeRobot's own image preprocessing
+        images, img_masks = p._preprocess_images(lb)
         tokens, masks = lb[TOKENS_KEY], lb[TOKEN_MASK_KEY]
         actions = p.prepare_action(lb)
         noise = p.model.sample_noise(actions.shape, actions.device)

@@ -65,8 +65,9 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
     def encode_context(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training and self.config.image_shift > 0:  # augmentation: training only, never at inference
             batch = {**batch, "image": random_shift(batch["image"], self.config.image_shift)}
-        image, text, text_pad = image_text_tokens(self.image_encoder, self.text_encoder, batch, self.type_embed[0],
-                                                  self.type_embed[2])
+        image, text, text_pad = image_text_tokens(
+            self.image_encoder, self.text_encoder, batch, self.type_embed[0], self.type_embed[2]
+        )
         state = batch["state"]
         if state.ndim != 2 or state.shape[1] != self.config.state_dim:
             raise ValueError(f"state must be [B, {self.config.state_dim}], got {tuple(state.shape)}")
@@ -76,7 +77,9 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         pad = torch.cat([torch.zeros(b, image.shape[1] + 1, dtype=torch.bool, device=tokens.device), text_pad], 1)
         return self.context_norm(self.context(tokens, src_key_padding_mask=pad)), pad
 
-    def predict_velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    def predict_velocity(
+        self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, pad: torch.Tensor
+    ) -> torch.Tensor:
         time = sinusoidal_embedding(t, self.config.dim).to(x_t.dtype)[:, None].expand(-1, x_t.shape[1], -1)
         tokens = self.action_time_mlp(torch.cat([self.action_in(x_t), time], -1)) + self.action_pos
         return self.action_out(self.expert(tokens, ctx, memory_key_padding_mask=pad))
@@ -99,9 +102,14 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         b, h, a = actions.shape
         if (h, a) != (self.config.chunk_size, self.config.action_dim):
             raise ValueError(
-                f"action chunk must be [B, {self.config.chunk_size}, {self.config.action_dim}], got {tuple(actions.shape)}"
+                f"action chunk must be [B, {self.config.chunk_size}, {self.config.action_dim}], "
+                f"got {tuple(actions.shape)}"
             )
-        valid = ~batch["action_is_pad"].bool() if "action_is_pad" in batch else torch.ones(b, h, dtype=torch.bool, device=actions.device)
+        valid = (
+            ~batch["action_is_pad"].bool()
+            if "action_is_pad" in batch
+            else torch.ones(b, h, dtype=torch.bool, device=actions.device)
+        )
         ctx, pad = self.encode_context(batch)
         if self.config.objective == "flow":
             noise = torch.randn_like(actions)
@@ -119,8 +127,13 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
 
     # ---------------------------------------------------------------------------------- inference
     @torch.no_grad()
-    def sample_actions(self, batch: Mapping[str, torch.Tensor], noise: torch.Tensor | None = None,
-                       generator: torch.Generator | None = None, num_steps: int | None = None) -> torch.Tensor:
+    def sample_actions(
+        self,
+        batch: Mapping[str, torch.Tensor],
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        num_steps: int | None = None,
+    ) -> torch.Tensor:
         """Normalised action chunk ``[B, H_a, A]`` (flow: Euler from t=1 noise to t=0)."""
         ctx, pad = self.encode_context(batch)
         if self.config.objective == "regression":

@@ -142,7 +142,9 @@ class Processor:
         return self.tokenizer(list(instruction))
 
     # -------------------------------------------------------------------------------------- batches
-    def preprocess(self, batch: Mapping[str, torch.Tensor], device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+    def preprocess(
+        self, batch: Mapping[str, torch.Tensor], device: torch.device | str | None = None
+    ) -> dict[str, torch.Tensor]:
         """A training batch -> model inputs (``image``, ``text_ids`` and, when present, normalised
         ``state``/``action`` plus the VLM labels, passed through unchanged)."""
         device = torch.device(device) if device is not None else batch["rgb"].device
@@ -153,16 +155,30 @@ class Processor:
         if "state" in batch.keys() and self.state_stats is not None:
             out["state"] = self._finite(self.state_stats.normalize(batch["state"].to(device).float()), "state")
         if "action_chunk" in batch.keys() and self.action_stats is not None:
-            out["action"] = self._finite(self.action_stats.normalize(batch["action_chunk"].to(device).float()), "action_chunk")
+            out["action"] = self._finite(
+                self.action_stats.normalize(batch["action_chunk"].to(device).float()), "action_chunk"
+            )
             out["action_is_pad"] = batch["action_is_pad"].to(device).bool()
-        for key in ("hv", "hv_valid", "h_star", "waypoints", "waypoints_len", "prompt_kind", "has_waypoints",
-                    "peek_paths", "peek_paths_len", "peek_mask", "peek_mask_len"):
+        for key in (
+            "hv",
+            "hv_valid",
+            "h_star",
+            "waypoints",
+            "waypoints_len",
+            "prompt_kind",
+            "has_waypoints",
+            "peek_paths",
+            "peek_paths_len",
+            "peek_mask",
+            "peek_mask_len",
+        ):
             if key in batch.keys():
                 out[key] = batch[key].to(device)
         return out
 
-    def preprocess_observation(self, rgb: torch.Tensor, state: torch.Tensor | None, instruction: Sequence[str],
-                               device: torch.device | str) -> dict[str, torch.Tensor]:
+    def preprocess_observation(
+        self, rgb: torch.Tensor, state: torch.Tensor | None, instruction: Sequence[str], device: torch.device | str
+    ) -> dict[str, torch.Tensor]:
         """A deployment observation -> model inputs (no labels)."""
         out = {
             "image": resize_images(rgb.to(device), self.image_size),
@@ -190,8 +206,11 @@ class Processor:
         return {
             "image_size": self.image_size,
             "instructions": self.instructions,
-            "tokenizer": {"vocab_size": self.tokenizer.vocab_size, "max_len": self.tokenizer.max_len,
-                          "bigrams": self.tokenizer.bigrams},
+            "tokenizer": {
+                "vocab_size": self.tokenizer.vocab_size,
+                "max_len": self.tokenizer.max_len,
+                "bigrams": self.tokenizer.bigrams,
+            },
             "state_stats": self.state_stats.to_dict() if self.state_stats else None,
             "action_stats": self.action_stats.to_dict() if self.action_stats else None,
         }

@@ -92,13 +92,27 @@ class NativeVLM(NativeCheckpointMixin, nn.Module):
         pad = torch.cat([torch.zeros(b, 1 + image.shape[1], dtype=torch.bool, device=image.device), text_pad], 1)
         return self.hv_head(self.norm(self.encoder(tokens, src_key_padding_mask=pad))[:, 0])
 
-    def _points(self, image: torch.Tensor, text: torch.Tensor, text_pad: torch.Tensor,
-                hv_cls: torch.Tensor, h_star_cls: torch.Tensor) -> torch.Tensor:
+    def _points(
+        self,
+        image: torch.Tensor,
+        text: torch.Tensor,
+        text_pad: torch.Tensor,
+        hv_cls: torch.Tensor,
+        h_star_cls: torch.Tensor,
+    ) -> torch.Tensor:
         b = image.shape[0]
-        labels = torch.stack([self.hv_embed(hv_cls) + self.type_embed[2], self.hv_embed(h_star_cls) + self.type_embed[3]], 1)
+        labels = torch.stack(
+            [self.hv_embed(hv_cls) + self.type_embed[2], self.hv_embed(h_star_cls) + self.type_embed[3]], 1
+        )
         tokens = torch.cat([image, text, labels], 1)
-        pad = torch.cat([torch.zeros(b, image.shape[1], dtype=torch.bool, device=image.device), text_pad,
-                         torch.zeros(b, 2, dtype=torch.bool, device=image.device)], 1)
+        pad = torch.cat(
+            [
+                torch.zeros(b, image.shape[1], dtype=torch.bool, device=image.device),
+                text_pad,
+                torch.zeros(b, 2, dtype=torch.bool, device=image.device),
+            ],
+            1,
+        )
         ctx = self.norm(self.encoder(tokens, src_key_padding_mask=pad))
         out = self.waypoint_decoder(self.point_queries.expand(b, -1, -1), ctx, memory_key_padding_mask=pad)
         return self.point_head(out).float()  # [B, P_max, 3]
@@ -135,7 +149,11 @@ class NativeVLM(NativeCheckpointMixin, nn.Module):
         hv_loss = (hv_ce * hv_ok).sum() / hv_ok.sum().clamp_min(1)
 
         b = image.shape[0]
-        has_wp = batch["has_waypoints"].bool() if "has_waypoints" in batch else torch.ones(b, dtype=torch.bool, device=image.device)
+        has_wp = (
+            batch["has_waypoints"].bool()
+            if "has_waypoints" in batch
+            else torch.ones(b, dtype=torch.bool, device=image.device)
+        )
         if has_wp.any():
             pts = self._points(image[has_wp], text[has_wp], text_pad[has_wp], hv_cls[has_wp], h_star_cls[has_wp])
             target, valid = self._targets({k: batch[k][has_wp] for k in ("waypoints", "waypoints_len")})
@@ -147,8 +165,13 @@ class NativeVLM(NativeCheckpointMixin, nn.Module):
             wp_loss = valid_loss = logits.new_zeros(())
         loss = c.hv_loss_weight * hv_loss + c.waypoint_loss_weight * wp_loss + c.valid_loss_weight * valid_loss
         hv_acc = ((logits.argmax(1) == hv_cls) & hv_ok).float().sum() / hv_ok.sum().clamp_min(1)
-        return {"loss": loss, "hv_loss": hv_loss.detach(), "waypoint_l1": wp_loss.detach(),
-                "valid_bce": valid_loss.detach(), "hv_acc": hv_acc.detach()}
+        return {
+            "loss": loss,
+            "hv_loss": hv_loss.detach(),
+            "waypoint_l1": wp_loss.detach(),
+            "valid_bce": valid_loss.detach(),
+            "hv_acc": hv_acc.detach(),
+        }
 
     # ---------------------------------------------------------------------------------- inference
     @torch.no_grad()
@@ -159,8 +182,9 @@ class NativeVLM(NativeCheckpointMixin, nn.Module):
         return self.class_to_hv(probs.argmax(-1)), probs
 
     @torch.no_grad()
-    def predict_waypoints(self, batch: Mapping[str, torch.Tensor], hv: torch.Tensor, h_star: torch.Tensor,
-                          threshold: float = 0.5) -> list[torch.Tensor]:
+    def predict_waypoints(
+        self, batch: Mapping[str, torch.Tensor], hv: torch.Tensor, h_star: torch.Tensor, threshold: float = 0.5
+    ) -> list[torch.Tensor]:
         """-> B tensors ``[P_i, 2]`` in [0, 1]: the leading run of slots whose validity exceeds ``threshold``."""
         image, text, text_pad = self._tokens(batch)
         b = image.shape[0]
@@ -204,14 +228,15 @@ class NativeVLMPolicy(_NativeImagePolicy):
     def predict_hv(self, rgb: torch.Tensor, instruction: Sequence[str]) -> torch.Tensor:
         return self.model.predict_hv(self._inputs(rgb, instruction))[0].cpu()
 
-    def predict_waypoints(self, rgb: torch.Tensor, instruction: Sequence[str], hv: torch.Tensor,
-                          h_star: torch.Tensor) -> list[torch.Tensor]:
+    def predict_waypoints(
+        self, rgb: torch.Tensor, instruction: Sequence[str], hv: torch.Tensor, h_star: torch.Tensor
+    ) -> list[torch.Tensor]:
         return self.model.predict_waypoints(self._inputs(rgb, instruction), hv, h_star)
 
 
-
-
-def _slot_targets(points: torch.Tensor, lengths: torch.Tensor, slots: int, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _slot_targets(
+    points: torch.Tensor, lengths: torch.Tensor, slots: int, name: str
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``[B, P, 2]`` points with ``[B]`` lengths -> zero-padded ``[B, slots, 2]`` and validity ``[B, slots]``."""
     if points.ndim != 3 or points.shape[-1] != 2:
         raise ValueError(f"{name} must be [B, P, 2], got {tuple(points.shape)}")
@@ -257,14 +282,15 @@ class NativePeekVLM(NativeCheckpointMixin, nn.Module):
     def _predict(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """-> raw outputs of the path slots ``[B, max_paths, max_path_points, 3]`` and mask slots ``[B, K, 3]``."""
         c = self.config
-        image, text, text_pad = image_text_tokens(self.image_encoder, self.text_encoder, batch, self.type_embed[0],
-                                                  self.type_embed[1])
+        image, text, text_pad = image_text_tokens(
+            self.image_encoder, self.text_encoder, batch, self.type_embed[0], self.type_embed[1]
+        )
         tokens = torch.cat([image, text], 1)
         b = tokens.shape[0]
         pad = torch.cat([torch.zeros(b, image.shape[1], dtype=torch.bool, device=tokens.device), text_pad], 1)
         ctx = self.norm(self.encoder(tokens, src_key_padding_mask=pad))
         out = self.head(self.decoder(self.queries.expand(b, -1, -1), ctx, memory_key_padding_mask=pad)).float()
-        return out[:, : self.n_path].reshape(b, c.max_paths, c.max_path_points, 3), out[:, self.n_path:]
+        return out[:, : self.n_path].reshape(b, c.max_paths, c.max_path_points, 3), out[:, self.n_path :]
 
     def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         c = self.config
@@ -277,11 +303,15 @@ class NativePeekVLM(NativeCheckpointMixin, nn.Module):
         if paths.ndim != 4 or paths.shape[1] > c.max_paths:
             raise ValueError(f"peek_paths must be [B, <= {c.max_paths}, P, 2], got {tuple(paths.shape)}")
         n_paths = paths.shape[1]
-        p_target, p_valid = _slot_targets(paths.reshape(b * n_paths, -1, 2), plen.reshape(-1), c.max_path_points, "path")
-        p_target = torch.cat([p_target.reshape(b, n_paths, -1, 2),
-                              p_target.new_zeros(b, c.max_paths - n_paths, c.max_path_points, 2)], 1)
-        p_valid = torch.cat([p_valid.reshape(b, n_paths, -1),
-                             p_valid.new_zeros(b, c.max_paths - n_paths, c.max_path_points)], 1)
+        p_target, p_valid = _slot_targets(
+            paths.reshape(b * n_paths, -1, 2), plen.reshape(-1), c.max_path_points, "path"
+        )
+        p_target = torch.cat(
+            [p_target.reshape(b, n_paths, -1, 2), p_target.new_zeros(b, c.max_paths - n_paths, c.max_path_points, 2)], 1
+        )
+        p_valid = torch.cat(
+            [p_valid.reshape(b, n_paths, -1), p_valid.new_zeros(b, c.max_paths - n_paths, c.max_path_points)], 1
+        )
         m_target, m_valid = _slot_targets(batch["peek_mask"], batch["peek_mask_len"].long(), c.max_mask_points, "mask")
 
         def l1(out, target, valid):
@@ -289,21 +319,26 @@ class NativePeekVLM(NativeCheckpointMixin, nn.Module):
             return (err * valid).sum() / valid.sum().clamp_min(1)
 
         path_l1, mask_l1 = l1(paths_out, p_target, p_valid), l1(mask_out, m_target, m_valid)
-        valid_bce = 0.5 * (F.binary_cross_entropy_with_logits(paths_out[..., 2], p_valid.float())
-                           + F.binary_cross_entropy_with_logits(mask_out[..., 2], m_valid.float()))
+        valid_bce = 0.5 * (
+            F.binary_cross_entropy_with_logits(paths_out[..., 2], p_valid.float())
+            + F.binary_cross_entropy_with_logits(mask_out[..., 2], m_valid.float())
+        )
         loss = c.waypoint_loss_weight * path_l1 + c.mask_loss_weight * mask_l1 + c.valid_loss_weight * valid_bce
         return {"loss": loss, "path_l1": path_l1.detach(), "mask_l1": mask_l1.detach(), "valid_bce": valid_bce.detach()}
 
     @torch.no_grad()
-    def predict_peek(self, batch: Mapping[str, torch.Tensor], threshold: float = 0.5
-                     ) -> tuple[list[list[torch.Tensor]], list[torch.Tensor]]:
+    def predict_peek(
+        self, batch: Mapping[str, torch.Tensor], threshold: float = 0.5
+    ) -> tuple[list[list[torch.Tensor]], list[torch.Tensor]]:
         """-> per example: its non-empty paths (each ``[P, 2]``) and its masking points ``[K, 2]``."""
         paths_out, mask_out = self._predict(batch)
         b = paths_out.shape[0]
         pxy, pok = torch.sigmoid(paths_out[..., :2]).cpu(), (torch.sigmoid(paths_out[..., 2]) > threshold).cpu()
         flat = _leading(pxy.reshape(b * self.config.max_paths, -1, 2), pok.reshape(b * self.config.max_paths, -1))
-        paths = [[p for p in flat[i * self.config.max_paths:(i + 1) * self.config.max_paths] if p.shape[0] > 0]
-                 for i in range(b)]
+        paths = [
+            [p for p in flat[i * self.config.max_paths : (i + 1) * self.config.max_paths] if p.shape[0] > 0]
+            for i in range(b)
+        ]
         masks = _leading(torch.sigmoid(mask_out[..., :2]).cpu(), (torch.sigmoid(mask_out[..., 2]) > threshold).cpu())
         return paths, masks
 
@@ -314,5 +349,7 @@ class NativePeekVLMPolicy(_NativeImagePolicy):
     model_class = NativePeekVLM
     model: NativePeekVLM
 
-    def predict_peek(self, rgb: torch.Tensor, instruction: Sequence[str]) -> tuple[list[list[torch.Tensor]], list[torch.Tensor]]:
+    def predict_peek(
+        self, rgb: torch.Tensor, instruction: Sequence[str]
+    ) -> tuple[list[list[torch.Tensor]], list[torch.Tensor]]:
         return self.model.predict_peek(self._inputs(rgb, instruction))

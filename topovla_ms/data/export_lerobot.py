@@ -43,8 +43,10 @@ VERSIONS = ("v3.0", "v2.1")
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's q01..q99 (pi0.5 normalizes with q01/q99)
 
 STATE_NAMES = (
-    [f"left_q{i}" for i in range(7)] + ["left_finger0", "left_finger1"]
-    + [f"right_q{i}" for i in range(7)] + ["right_finger0", "right_finger1"]
+    [f"left_q{i}" for i in range(7)]
+    + ["left_finger0", "left_finger1"]
+    + [f"right_q{i}" for i in range(7)]
+    + ["right_finger0", "right_finger1"]
     + [f"left_tcp_{k}" for k in ("x", "y", "z", "qw", "qx", "qy", "qz")]
     + [f"right_tcp_{k}" for k in ("x", "y", "z", "qw", "qx", "qy", "qz")]
 )
@@ -80,17 +82,28 @@ class LeRobotExportConfig:
 
 
 def _features(H: int, W: int, S: int, A: int, P: int, cfg: LeRobotExportConfig) -> dict:
-    scalar = lambda dt: {"dtype": dt, "shape": [1], "names": None}  # noqa: E731
+    scalar = lambda dt: {"dtype": dt, "shape": [1], "names": None}
     return {
         cfg.image_key: {
-            "dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
+            "dtype": "video",
+            "shape": [H, W, 3],
+            "names": ["height", "width", "channels"],
             "info": {
-                "video.height": H, "video.width": W, "video.codec": cfg.vcodec.replace("lib", "").replace("x264", "h264"),
-                "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": cfg.fps,
-                "video.channels": 3, "has_audio": False,
+                "video.height": H,
+                "video.width": W,
+                "video.codec": cfg.vcodec.replace("lib", "").replace("x264", "h264"),
+                "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False,
+                "video.fps": cfg.fps,
+                "video.channels": 3,
+                "has_audio": False,
             },
         },
-        "observation.state": {"dtype": "float32", "shape": [S], "names": STATE_NAMES if S == len(STATE_NAMES) else None},
+        "observation.state": {
+            "dtype": "float32",
+            "shape": [S],
+            "names": STATE_NAMES if S == len(STATE_NAMES) else None,
+        },
         "action": {"dtype": "float32", "shape": [A], "names": ACTION_NAMES if A == len(ACTION_NAMES) else None},
         "hv": scalar("int64"),
         "h_star": scalar("int64"),
@@ -110,7 +123,11 @@ def _stats(x: np.ndarray) -> dict[str, Any]:
     """LeRobot per-feature stats over axis 0 (min/max/mean/std/count + q01..q99)."""
     x = np.asarray(x, dtype=np.float64)
     out = {
-        "min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([x.shape[0]]),
+        "min": x.min(0),
+        "max": x.max(0),
+        "mean": x.mean(0),
+        "std": x.std(0),
+        "count": np.array([x.shape[0]]),
     }
     qs = np.quantile(x, QUANTILES, axis=0)
     for q, v in zip(QUANTILES, qs):
@@ -138,8 +155,11 @@ def _aggregate(per_episode: list[dict[str, dict]]) -> dict[str, dict]:
         mean = (w * means).sum(0)
         var = (w * (np.stack([e["std"] for e in eps]) ** 2 + (means - mean) ** 2)).sum(0)
         agg = {
-            "min": np.stack([e["min"] for e in eps]).min(0), "max": np.stack([e["max"] for e in eps]).max(0),
-            "mean": mean, "std": np.sqrt(var), "count": np.array([int(n.sum())]),
+            "min": np.stack([e["min"] for e in eps]).min(0),
+            "max": np.stack([e["max"] for e in eps]).max(0),
+            "mean": mean,
+            "std": np.sqrt(var),
+            "count": np.array([int(n.sum())]),
         }
         for k in eps[0]:
             if k.startswith("q"):
@@ -159,10 +179,23 @@ def _tasks_table(tasks: list[str]):
     table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
     pandas_meta = {
         "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-                            "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
             {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
@@ -205,8 +238,15 @@ class _VideoWriter:
         self.container.close()
 
 
-def _prepare_episode(ep: Episode, n: int, frame_cursor: int, task_index: int, cfg: LeRobotExportConfig,
-                     prompt_fn: Callable | None, path: Path):
+def _prepare_episode(
+    ep: Episode,
+    n: int,
+    frame_cursor: int,
+    task_index: int,
+    cfg: LeRobotExportConfig,
+    prompt_fn: Callable | None,
+    path: Path,
+):
     """One episode as LeRobot frames: (uint8 frames [T, H, W, 3], pyarrow table, per-feature stats)."""
     import pyarrow as pa
     import torch
@@ -223,14 +263,22 @@ def _prepare_episode(ep: Episode, n: int, frame_cursor: int, task_index: int, cf
     wp[:, :k] = ep.waypoints[:T, :k]
     if cfg.draw_prompts and (lens > 0).any():
         fn = prompt_fn or default_prompt_fn()
-        rgb = torch.as_tensor(fn(rgb, torch.from_numpy(wp), torch.from_numpy(lens), torch.from_numpy(ep.prompt_kind[:T])))
+        rgb = torch.as_tensor(
+            fn(rgb, torch.from_numpy(wp), torch.from_numpy(lens), torch.from_numpy(ep.prompt_kind[:T]))
+        )
     frames = rgb.numpy()
     ts = (np.arange(T) / cfg.fps).astype(np.float32)
-    vec = lambda x, d: pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(x).reshape(-1), pa.float32()), d)  # noqa: E731
+    vec = lambda x, d: pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(x).reshape(-1), pa.float32()), d)
     scalars = {
-        "hv": ep.hv[:T], "h_star": np.full(T, ep.h_star), "waypoints_len": lens, "prompt_kind": ep.prompt_kind[:T],
-        "subgoal": ep.subgoal[:T], "frame_index": np.arange(T), "episode_index": np.full(T, n),
-        "index": frame_cursor + np.arange(T), "task_index": np.full(T, task_index),
+        "hv": ep.hv[:T],
+        "h_star": np.full(T, ep.h_star),
+        "waypoints_len": lens,
+        "prompt_kind": ep.prompt_kind[:T],
+        "subgoal": ep.subgoal[:T],
+        "frame_index": np.arange(T),
+        "episode_index": np.full(T, n),
+        "index": frame_cursor + np.arange(T),
+        "task_index": np.full(T, task_index),
     }
     cols = {
         "observation.state": vec(ep.state[:T], ep.state.shape[1]),
@@ -239,8 +287,21 @@ def _prepare_episode(ep: Episode, n: int, frame_cursor: int, task_index: int, cf
         "timestamp": pa.array(ts, pa.float32()),
         **{k: pa.array(v, pa.int64()) for k, v in scalars.items()},
     }
-    order = ["observation.state", "action", "hv", "h_star", "waypoints", "waypoints_len", "prompt_kind", "subgoal",
-             "timestamp", "frame_index", "episode_index", "index", "task_index"]
+    order = [
+        "observation.state",
+        "action",
+        "hv",
+        "h_star",
+        "waypoints",
+        "waypoints_len",
+        "prompt_kind",
+        "subgoal",
+        "timestamp",
+        "frame_index",
+        "episode_index",
+        "index",
+        "task_index",
+    ]
     table = pa.table({k: cols[k] for k in order})
     stats = {
         cfg.image_key: _image_stats(frames),
@@ -324,21 +385,29 @@ def _write_lerobot(selected, out: Path, cfg: LeRobotExportConfig, prompt_fn, pa,
                     dp = out / DATA_PATH.format(chunk_index=fchunk, file_index=fidx)
                     dp.parent.mkdir(parents=True, exist_ok=True)
                     writer = pq.ParquetWriter(str(dp), table.schema)
-                    video = _VideoWriter(out / VIDEO_PATH.format(video_key=cfg.image_key, chunk_index=fchunk,
-                                                                 file_index=fidx), H, W, cfg)
+                    video = _VideoWriter(
+                        out / VIDEO_PATH.format(video_key=cfg.image_key, chunk_index=fchunk, file_index=fidx), H, W, cfg
+                    )
                 writer.write_table(table)
                 video.write(frames)
                 fchunk, fidx = divmod(file_index, CHUNKS_SIZE)
                 row = {
-                    "episode_index": n, "tasks": [ep.instruction], "length": T,
-                    "data/chunk_index": fchunk, "data/file_index": fidx,
-                    "dataset_from_index": frame_cursor, "dataset_to_index": frame_cursor + T,
-                    f"videos/{cfg.image_key}/chunk_index": fchunk, f"videos/{cfg.image_key}/file_index": fidx,
+                    "episode_index": n,
+                    "tasks": [ep.instruction],
+                    "length": T,
+                    "data/chunk_index": fchunk,
+                    "data/file_index": fidx,
+                    "dataset_from_index": frame_cursor,
+                    "dataset_to_index": frame_cursor + T,
+                    f"videos/{cfg.image_key}/chunk_index": fchunk,
+                    f"videos/{cfg.image_key}/file_index": fidx,
                     f"videos/{cfg.image_key}/from_timestamp": video_time,
                     f"videos/{cfg.image_key}/to_timestamp": video_time + T / cfg.fps,
-                    "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                    "meta/episodes/chunk_index": 0,
+                    "meta/episodes/file_index": 0,
                     # provenance, so an exported frame can be traced to its recording
-                    "source": ep.source, "source_file": str(path),
+                    "source": ep.source,
+                    "source_file": str(path),
                 }
                 for fk, fst in st.items():
                     for sk, sv in fst.items():
@@ -349,12 +418,25 @@ def _write_lerobot(selected, out: Path, cfg: LeRobotExportConfig, prompt_fn, pa,
                 dp = out / DATA_PATH_V21.format(episode_chunk=chunk, episode_index=n)
                 dp.parent.mkdir(parents=True, exist_ok=True)
                 pq.write_table(table, str(dp))
-                vw = _VideoWriter(out / VIDEO_PATH_V21.format(episode_chunk=chunk, video_key=cfg.image_key,
-                                                              episode_index=n), H, W, cfg)
+                vw = _VideoWriter(
+                    out / VIDEO_PATH_V21.format(episode_chunk=chunk, video_key=cfg.image_key, episode_index=n),
+                    H,
+                    W,
+                    cfg,
+                )
                 vw.write(frames)
                 vw.close()
-                jsonl["episodes"].append(json.dumps({"episode_index": n, "tasks": [ep.instruction], "length": T,
-                                                     "source": ep.source, "source_file": str(path)}))
+                jsonl["episodes"].append(
+                    json.dumps(
+                        {
+                            "episode_index": n,
+                            "tasks": [ep.instruction],
+                            "length": T,
+                            "source": ep.source,
+                            "source_file": str(path),
+                        }
+                    )
+                )
                 jsonl["episodes_stats"].append(json.dumps({"episode_index": n, "stats": _tolist(st)}))
             frame_cursor += T
     finally:
@@ -378,16 +460,32 @@ def _write_lerobot(selected, out: Path, cfg: LeRobotExportConfig, prompt_fn, pa,
         ep_path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(ep_rows), str(ep_path))
         pq.write_table(_tasks_table(tasks), str(out / "meta" / "tasks.parquet"))
-        info.update(chunks_size=CHUNKS_SIZE, data_files_size_in_mb=100, video_files_size_in_mb=500, fps=cfg.fps,
-                    splits={"train": f"0:{n_eps}"}, data_path=DATA_PATH, video_path=VIDEO_PATH, features=features)
+        info.update(
+            chunks_size=CHUNKS_SIZE,
+            data_files_size_in_mb=100,
+            video_files_size_in_mb=500,
+            fps=cfg.fps,
+            splits={"train": f"0:{n_eps}"},
+            data_path=DATA_PATH,
+            video_path=VIDEO_PATH,
+            features=features,
+        )
     else:
         for name, lines in jsonl.items():
             (out / "meta" / f"{name}.jsonl").write_text("".join(line + "\n" for line in lines))
         (out / "meta" / "tasks.jsonl").write_text(
-            "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(tasks)))
-        info.update(total_videos=n_eps, total_chunks=(n_eps - 1) // CHUNKS_SIZE + 1, chunks_size=CHUNKS_SIZE,
-                    fps=cfg.fps, splits={"train": f"0:{n_eps}"}, data_path=DATA_PATH_V21, video_path=VIDEO_PATH_V21,
-                    features=features)
+            "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(tasks))
+        )
+        info.update(
+            total_videos=n_eps,
+            total_chunks=(n_eps - 1) // CHUNKS_SIZE + 1,
+            chunks_size=CHUNKS_SIZE,
+            fps=cfg.fps,
+            splits={"train": f"0:{n_eps}"},
+            data_path=DATA_PATH_V21,
+            video_path=VIDEO_PATH_V21,
+            features=features,
+        )
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     return info
 
@@ -424,24 +522,32 @@ def read_lerobot(root: str | Path, episodes: Sequence[int] | None = None) -> tup
     if version == "v3.0":
         tasks_tbl = pq.read_table(root / "meta" / "tasks.parquet").to_pydict()
         task_of = dict(zip(tasks_tbl["task_index"], tasks_tbl["task"]))
-        rows = [r for f in sorted((root / "meta" / "episodes").rglob("*.parquet")) for r in pq.read_table(f).to_pylist()]
-        locate = lambda r: (  # noqa: E731
+        rows = [
+            r for f in sorted((root / "meta" / "episodes").rglob("*.parquet")) for r in pq.read_table(f).to_pylist()
+        ]
+        locate = lambda r: (
             root / info["data_path"].format(chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]),
-            root / info["video_path"].format(video_key=video_key, chunk_index=r[f"videos/{video_key}/chunk_index"],
-                                             file_index=r[f"videos/{video_key}/file_index"]),
+            root
+            / info["video_path"].format(
+                video_key=video_key,
+                chunk_index=r[f"videos/{video_key}/chunk_index"],
+                file_index=r[f"videos/{video_key}/file_index"],
+            ),
             r[f"videos/{video_key}/from_timestamp"],
         )
     else:
-        lines = lambda name: [json.loads(x) for x in (root / "meta" / name).read_text().splitlines() if x.strip()]  # noqa: E731
+        lines = lambda name: [json.loads(x) for x in (root / "meta" / name).read_text().splitlines() if x.strip()]
         task_of = {t["task_index"]: t["task"] for t in lines("tasks.jsonl")}
         rows, start = [], 0
         for r in sorted(lines("episodes.jsonl"), key=lambda r: r["episode_index"]):
             rows.append({**r, "dataset_from_index": start, "dataset_to_index": start + r["length"]})
             start += r["length"]
-        locate = lambda r: (  # noqa: E731
+        locate = lambda r: (
             root / info["data_path"].format(episode_chunk=r["episode_index"] // cs, episode_index=r["episode_index"]),
-            root / info["video_path"].format(episode_chunk=r["episode_index"] // cs, video_key=video_key,
-                                             episode_index=r["episode_index"]),
+            root
+            / info["video_path"].format(
+                episode_chunk=r["episode_index"] // cs, video_key=video_key, episode_index=r["episode_index"]
+            ),
             0.0,
         )
     want = set(range(len(rows))) if episodes is None else set(episodes)
@@ -459,11 +565,16 @@ def read_lerobot(root: str | Path, episodes: Sequence[int] | None = None) -> tup
             raise ValueError(f"{dp}: episode {r['episode_index']} has {len(sel)} rows, meta says {r['length']}")
         if vp not in cache:
             with av.open(str(vp)) as c:
-                cache[vp] = {round(float(f.pts * f.time_base), 4): f.to_ndarray(format="rgb24") for f in c.decode(video=0)}
+                cache[vp] = {
+                    round(float(f.pts * f.time_base), 4): f.to_ndarray(format="rgb24") for f in c.decode(video=0)
+                }
         try:
             frames = np.stack([cache[vp][round(t0 + float(ts), 4)] for ts in cols["timestamp"]])
         except KeyError as e:
             raise ValueError(f"{vp}: no frame at timestamp {e} for episode {r['episode_index']}") from None
-        out.append(LeRobotEpisode(index=r["episode_index"], task=task_of[int(cols["task_index"][0])], frames=frames,
-                                  columns=cols))
+        out.append(
+            LeRobotEpisode(
+                index=r["episode_index"], task=task_of[int(cols["task_index"][0])], frames=frames, columns=cols
+            )
+        )
     return info, out

@@ -115,8 +115,9 @@ def _write_llamafactory(dirs: list[Path], out: Path, cfg: LlamaFactoryExportConf
     n_images = 0
     params = [cv2.IMWRITE_PNG_COMPRESSION, 3] if cfg.image_format == "png" else [cv2.IMWRITE_JPEG_QUALITY, 95]
     for d in dirs:
-        for fr in iter_frames(d, every=cfg.every, success_only=cfg.success_only, sources=cfg.sources,
-                              image_size=cfg.image_size):
+        for fr in iter_frames(
+            d, every=cfg.every, success_only=cfg.success_only, sources=cfg.sources, image_size=cfg.image_size
+        ):
             rel = Path("images") / tags[d] / Path(fr.episode).stem / f"{fr.frame_index:05d}.{cfg.image_format}"
             path = out / rel
             path.parent.mkdir(parents=True, exist_ok=True)

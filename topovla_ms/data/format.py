@@ -33,7 +33,11 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SOURCES = ("nominal", "correction", "continuation")
 # extras/prompt_kind codes: topovla_ms.prompts.PromptKind's values (the one enum), by lower-case name
-PROMPT_NONE, PROMPT_CORRECTION, PROMPT_CONTINUATION = int(PromptKind.NONE), int(PromptKind.CORRECTION), int(PromptKind.CONTINUATION)
+PROMPT_NONE, PROMPT_CORRECTION, PROMPT_CONTINUATION = (
+    int(PromptKind.NONE),
+    int(PromptKind.CORRECTION),
+    int(PromptKind.CONTINUATION),
+)
 PROMPT_KINDS = {k.name.lower(): int(k) for k in PromptKind}
 TMP_SUFFIX = ".tmp"
 LOCK_FILE = ".manifest.lock"
@@ -314,8 +318,12 @@ def write_episode(directory: str | Path, name: str, ep: Episode, *, compression_
             _write_tree(g.create_group("env_states", track_order=True), ep.env_states)
         obs = g.create_group("obs", track_order=True)
         obs.create_dataset(
-            "rgb", data=ep.rgb, dtype=np.uint8, chunks=(1, H, W, 3),
-            compression="gzip", compression_opts=compression_level,
+            "rgb",
+            data=ep.rgb,
+            dtype=np.uint8,
+            chunks=(1, H, W, 3),
+            compression="gzip",
+            compression_opts=compression_level,
         )
         obs.create_dataset("state", data=ep.state, dtype=np.float32)
         ex = g.create_group("extras", track_order=True)
@@ -409,7 +417,8 @@ def read_episode(path: str | Path, *, load_rgb: bool = True, load_env_states: bo
         raise CorruptEpisodeError(f"{path}: unreadable HDF5 file ({e})") from None
     if int(ep_meta.get("elapsed_steps", -1)) != fields["actions"].shape[0]:
         raise CorruptEpisodeError(
-            f"{path}: {json_path.name} says {ep_meta.get('elapsed_steps')} steps, the .h5 has {fields['actions'].shape[0]}"
+            f"{path}: {json_path.name} says {ep_meta.get('elapsed_steps')} steps, "
+            f"the .h5 has {fields['actions'].shape[0]}"
         )
     try:
         return Episode(
@@ -481,7 +490,9 @@ class DatasetWriter:
         with _manifest_lock(self.root):
             if (self.root / MANIFEST).exists():
                 if not resume:
-                    raise ValueError(f"{self.root} already holds a dataset ({MANIFEST}); pass --resume or use a new folder")
+                    raise ValueError(
+                        f"{self.root} already holds a dataset ({MANIFEST}); pass --resume or use a new folder"
+                    )
                 self._merge_from_disk(verify=True)
             elif any(self.root.glob("ep_*.h5")):
                 raise ValueError(f"{self.root} holds episode files but no {MANIFEST}; refusing to mix datasets")
@@ -523,8 +534,15 @@ class DatasetWriter:
     def next_index(self) -> int:
         return max(self.records, default=-1) + 1
 
-    def add(self, ep: Episode | None, *, index: int | None = None, store: bool = True, seconds: float = 0.0,
-            record: EpisodeRecord | None = None) -> EpisodeRecord:
+    def add(
+        self,
+        ep: Episode | None,
+        *,
+        index: int | None = None,
+        store: bool = True,
+        seconds: float = 0.0,
+        record: EpisodeRecord | None = None,
+    ) -> EpisodeRecord:
         """Record episode `index` (default: the next free one); write its files when `store`."""
         if record is None and ep is None:
             raise ValueError("need an episode or a record")
@@ -537,8 +555,14 @@ class DatasetWriter:
                 raise ValueError(f"episode {index} is already in {self.root / MANIFEST}")
             if record is None:
                 record = EpisodeRecord(
-                    index=index, seed=ep.seed, success=ep.is_success, length=ep.length, source=ep.source,
-                    task=ep.task, file=None, seconds=float(seconds),
+                    index=index,
+                    seed=ep.seed,
+                    success=ep.is_success,
+                    length=ep.length,
+                    source=ep.source,
+                    task=ep.task,
+                    file=None,
+                    seconds=float(seconds),
                 )
             record.index = index
             if store:

@@ -96,11 +96,15 @@ class LoaderConfig:
         if self.peek_max_paths < 1:
             raise ValueError("peek_max_paths must be >= 1")
         if self.peek_labels.max_path_points > self.peek_max_path_points:
-            raise ValueError(f"peek_labels.max_path_points={self.peek_labels.max_path_points} exceeds "
-                             f"peek_max_path_points={self.peek_max_path_points}")
+            raise ValueError(
+                f"peek_labels.max_path_points={self.peek_labels.max_path_points} exceeds "
+                f"peek_max_path_points={self.peek_max_path_points}"
+            )
         if self.peek_labels.max_mask_points > self.peek_max_mask_points:
-            raise ValueError(f"peek_labels.max_mask_points={self.peek_labels.max_mask_points} exceeds "
-                             f"peek_max_mask_points={self.peek_max_mask_points}")
+            raise ValueError(
+                f"peek_labels.max_mask_points={self.peek_labels.max_mask_points} exceeds "
+                f"peek_max_mask_points={self.peek_max_mask_points}"
+            )
 
 
 # integer per-frame fields a batch can be balanced over
@@ -138,7 +142,10 @@ def _select(data_dirs: Sequence[Path], cfg: LoaderConfig) -> list[tuple[Dataset,
         for r in ds.stored(success_only=cfg.success_only, sources=cfg.sources):
             out.append((ds, r))
     if not out:
-        raise ValueError(f"no stored episodes match (success_only={cfg.success_only}, sources={cfg.sources}) in {list(map(str, data_dirs))}")
+        raise ValueError(
+            f"no stored episodes match (success_only={cfg.success_only}, sources={cfg.sources}) "
+            f"in {list(map(str, data_dirs))}"
+        )
     return out
 
 
@@ -162,8 +169,16 @@ def action_chunks(actions: torch.Tensor, chunk_size: int) -> tuple[torch.Tensor,
     return actions[idx.clamp_(max=T - 1)], pad
 
 
-def episode_frames(ep: Episode, *, chunk_size: int, image_size: tuple[int, int] | None, max_waypoints: int,
-                   task_index: int, episode_index: int, path: str = "") -> TensorDict:
+def episode_frames(
+    ep: Episode,
+    *,
+    chunk_size: int,
+    image_size: tuple[int, int] | None,
+    max_waypoints: int,
+    task_index: int,
+    episode_index: int,
+    path: str = "",
+) -> TensorDict:
     """The `T` training frames of one episode (observations 0..T-1 paired with their action chunks)."""
     T = ep.length
     P = ep.waypoints.shape[1]
@@ -217,13 +232,16 @@ def episode_peek_fields(ep: Episode, cfg: LoaderConfig, path: str = "") -> dict[
     positions from ``ee_pose``, ``object_points`` and the gripper commands.
     """
     if ep.object_points is None:
-        raise ValueError(f"{path}: prompts='peek' needs extras/object_points (points on the moved objects, recorded "
-                         "from env.peek_object_points()); this episode has none, re-record it")
+        raise ValueError(
+            f"{path}: prompts='peek' needs extras/object_points (points on the moved objects, recorded "
+            "from env.peek_object_points()); this episode has none, re-record it"
+        )
     if min(ep.rgb.shape[1:3]) < 1:
         raise ValueError(f"{path}: PEEK labels need the episode's images (the camera intrinsics belong to their size)")
     cam = Camera(ep.camera_intrinsic, ep.camera_extrinsic, *ep.rgb.shape[1:3])
-    labels = episode_peek_labels(ep.ee_pose[..., :3], ep.object_points, cam,
-                                 gripper_closed=peek_gripper_closed(ep.actions), cfg=cfg.peek_labels)
+    labels = episode_peek_labels(
+        ep.ee_pose[..., :3], ep.object_points, cam, gripper_closed=peek_gripper_closed(ep.actions), cfg=cfg.peek_labels
+    )
     return pack_peek(labels[: ep.length], cfg.peek_max_paths, cfg.peek_max_path_points, cfg.peek_max_mask_points)
 
 
@@ -249,7 +267,9 @@ class DrawPrompts:
         td = td.clone(recurse=False)
         out = torch.as_tensor(self._fn(td["rgb"], td["waypoints"], lens, td["prompt_kind"]))
         if out.shape != td["rgb"].shape or out.dtype != torch.uint8:
-            raise ValueError(f"prompt_fn returned {tuple(out.shape)} {out.dtype}, expected {tuple(td['rgb'].shape)} uint8")
+            raise ValueError(
+                f"prompt_fn returned {tuple(out.shape)} {out.dtype}, expected {tuple(td['rgb'].shape)} uint8"
+            )
         td.set("rgb", out)
         return td
 
@@ -305,15 +325,24 @@ def build_replay_buffer(
             state_dim, action_dim = ep.state.shape[1], ep.actions.shape[1]
             image_size = image_size or tuple(ep.rgb.shape[1:3])
         elif (ep.state.shape[1], ep.actions.shape[1]) != (state_dim, action_dim):
-            raise ValueError(f"{path}: state/action dims {ep.state.shape[1]}/{ep.actions.shape[1]} differ from "
-                             f"the first episode's {state_dim}/{action_dim}")
+            raise ValueError(
+                f"{path}: state/action dims {ep.state.shape[1]}/{ep.actions.shape[1]} differ from "
+                f"the first episode's {state_dim}/{action_dim}"
+            )
         elif cfg.image_size is None and tuple(ep.rgb.shape[1:3]) != image_size:
             raise ValueError(f"{path}: image size {ep.rgb.shape[1:3]} differs from {image_size}; set image_size")
         if ep.instruction not in instructions:
             instructions.append(ep.instruction)
             tasks.append(ep.task)
-        td = episode_frames(ep, chunk_size=cfg.chunk_size, image_size=image_size, max_waypoints=cfg.max_waypoints,
-                            task_index=instructions.index(ep.instruction), episode_index=len(files), path=str(path))
+        td = episode_frames(
+            ep,
+            chunk_size=cfg.chunk_size,
+            image_size=image_size,
+            max_waypoints=cfg.max_waypoints,
+            task_index=instructions.index(ep.instruction),
+            episode_index=len(files),
+            path=str(path),
+        )
         if cfg.prompts == "peek":
             peek = episode_peek_fields(ep, cfg, str(path))
             td.update(peek)
@@ -325,8 +354,14 @@ def build_replay_buffer(
         files.append(str(path))
         n_frames += ep.length
     info = DatasetInfo(
-        instructions=instructions, tasks=tasks, num_episodes=len(files), num_frames=n_frames,
-        state_dim=state_dim, action_dim=action_dim, image_size=tuple(image_size), chunk_size=cfg.chunk_size,
+        instructions=instructions,
+        tasks=tasks,
+        num_episodes=len(files),
+        num_frames=n_frames,
+        state_dim=state_dim,
+        action_dim=action_dim,
+        image_size=tuple(image_size),
+        chunk_size=cfg.chunk_size,
         episode_files=files,
     )
     return buffer, info
@@ -377,8 +412,15 @@ def iter_frames(
         for j, t in enumerate(idx):
             L = int(ep.waypoints_len[t])
             yield VLMFrame(
-                image=rgb[j], hv=int(ep.hv[t]), hv_valid=bool(ep.hv_valid[t]), h_star=ep.h_star,
-                waypoints=ep.waypoints[t, :L].copy(), prompt_kind=int(ep.prompt_kind[t]),
-                instruction=ep.instruction, task=ep.task, source=ep.source, episode=str(ds.path(rec)),
+                image=rgb[j],
+                hv=int(ep.hv[t]),
+                hv_valid=bool(ep.hv_valid[t]),
+                h_star=ep.h_star,
+                waypoints=ep.waypoints[t, :L].copy(),
+                prompt_kind=int(ep.prompt_kind[t]),
+                instruction=ep.instruction,
+                task=ep.task,
+                source=ep.source,
+                episode=str(ds.path(rec)),
                 frame_index=int(t),
             )

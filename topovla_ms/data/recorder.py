@@ -166,8 +166,14 @@ class EpisodeRecorder:
         self._wp_len.append(np.zeros(B, np.int64))
         self._pk.append(np.zeros(B, np.int64))
 
-    def start(self, info: Mapping[str, Any], *, seeds: Sequence[int] | int | None = None,
-              reset_kwargs: Mapping[str, Any] | None = None, episode_info: Sequence[Mapping] | None = None) -> None:
+    def start(
+        self,
+        info: Mapping[str, Any],
+        *,
+        seeds: Sequence[int] | int | None = None,
+        reset_kwargs: Mapping[str, Any] | None = None,
+        episode_info: Sequence[Mapping] | None = None,
+    ) -> None:
         """Begin recording from the observation `env.reset` just produced."""
         B = self.num_envs
         self._rgb, self._state, self._ee, self._points = [], [], [], []
@@ -239,7 +245,9 @@ class EpisodeRecorder:
                 prompt_kind = PROMPT_KINDS[prompt_kind]
             self._pk[-1] = _batched(prompt_kind, B, "prompt_kind", np.int64)
 
-    def step(self, action: Any, info: Mapping[str, Any], terminated: Any, truncated: Any, reward: Any = None) -> np.ndarray:
+    def step(
+        self, action: Any, info: Mapping[str, Any], terminated: Any, truncated: Any, reward: Any = None
+    ) -> np.ndarray:
         """Record the action taken from the latest observation and the observation it led to.
 
         Returns the per-env `done` mask (bool [B]) after this step; envs already done are not extended.
@@ -281,7 +289,7 @@ class EpisodeRecorder:
         episodes = []
         for b in range(self.num_envs):
             T = int(self._end[b]) if self._end[b] > 0 else T_all
-            sl = lambda xs, n: np.stack([x[b] for x in xs[:n]])  # noqa: E731
+            sl = lambda xs, n: np.stack([x[b] for x in xs[:n]])
             rewards = None if any(r is None for r in self._rew[:T]) else sl(self._rew, T)
             reset_kwargs = dict(self._reset_kwargs)
             if self._seeds[b] is not None:
@@ -351,7 +359,10 @@ def record_oracle_episode(
     _, info = env.reset(**reset_kwargs)
     oracle.reset(env)
     rec = EpisodeRecorder(
-        env, task=task, source="nominal", subgoal_names=list(getattr(oracle, "subgoal_names", [])),
+        env,
+        task=task,
+        source="nominal",
+        subgoal_names=list(getattr(oracle, "subgoal_names", [])),
         record_env_states=record_env_states,
     )
     rec.start(info, seeds=[seed], reset_kwargs={k: v for k, v in reset_kwargs.items() if k != "seed"})

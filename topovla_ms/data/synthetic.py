@@ -148,8 +148,9 @@ class FakeTaskEnv:
         max_episode_steps = 40
         kwargs: dict = {}
 
-    def __init__(self, image_size: tuple[int, int] = (24, 32), length: int = 12, fail_every: int = 3,
-                 max_episode_steps: int = 40):
+    def __init__(
+        self, image_size: tuple[int, int] = (24, 32), length: int = 12, fail_every: int = 3, max_episode_steps: int = 40
+    ):
         self.unwrapped = self
         self.num_envs = 1
         self.spec = self._Spec()
@@ -178,8 +179,11 @@ class FakeTaskEnv:
         success = (not fails) and self._t >= self.length
         hv = 1 if self._t >= self.length // 2 else -1
         return {
-            "success": torch.tensor([success]), "hv": torch.tensor([hv]), "hv_value": torch.tensor([hv * 0.97]),
-            "hv_valid": torch.tensor([True]), "hv_correct": torch.tensor([hv == self.h_star]),
+            "success": torch.tensor([success]),
+            "hv": torch.tensor([hv]),
+            "hv_value": torch.tensor([hv * 0.97]),
+            "hv_valid": torch.tensor([True]),
+            "hv_correct": torch.tensor([hv == self.h_star]),
         }
 
     def step(self, action):
