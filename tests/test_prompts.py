@@ -626,3 +626,40 @@ def test_question_texts_and_one_way_prompt_layering():
     assert tuple(packed) == peek.PEEK_KEYS
     assert loader.PEEK_KEYS is sources.PEEK_KEYS is modeling_native.PEEK_KEYS is peek.PEEK_KEYS
     assert fmt.PROMPT_KINDS == {k.name.lower(): int(k) for k in prompts.PromptKind}
+
+
+def test_gallery_from_recorded_data_draws_the_stored_prompts(tmp_path):
+    """`--data`: the correction / continuation panels are recorded frames with their stored waypoints,
+    drawn by the training loader's function (pixel-identical to what the VLA is trained on)."""
+    import argparse
+    import re
+
+    from _learner_synthetic import write_dataset
+
+    from topovla_ms import gallery
+    from topovla_ms.data.format import Dataset
+
+    data = write_dataset(tmp_path / "d", episodes=3, T=12, image_size=(48, 64), object_points=6)
+    parser = argparse.ArgumentParser()
+    gallery.add_arguments(parser)
+    out = tmp_path / "g"
+    args = parser.parse_args(["--out", str(out), "--data", str(data), "--tasks", "box_pickup", "--scale", "1"])
+    assert gallery.run(args) == 0
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "box_pickup_continuation.png",
+        "box_pickup_correction.png",
+        "box_pickup_peek.png",
+    ]
+    ds = Dataset(data)
+    rec = next(r for r in ds.stored(sources=("correction",)))
+    ep = ds.read(rec)
+    L = int(ep.waypoints_len[0])
+    want = draw_prompt(ep.rgb[0], torch.from_numpy(ep.waypoints[0, :L].copy()), int(ep.prompt_kind[0]))
+    got = cv2.imread(str(out / "box_pickup_correction.png"))[..., ::-1]
+    assert np.array_equal(got[28:, 64 + 4 :], want) and np.array_equal(got[28:, :64], ep.rgb[0])
+    index = (out / "index.md").read_text()
+    assert "recorded data" in index and rec.file in index
+    (wp,) = [t for t in re.findall(r"Target: `(<wp>.*?</wp>)`", index)][:1]
+    assert parse_waypoints(wp)[0].shape[0] == L
+    with pytest.raises(FileNotFoundError, match="no manifest"):
+        gallery.data_panels([tmp_path / "nothing"])

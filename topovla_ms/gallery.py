@@ -10,6 +10,12 @@ path (the oracle's align + thread), the continuation arrow (the oracle's next su
 trajectory are what the expert really does. A small painter's-algorithm renderer over the same camera and
 layout (``--source synthetic``) needs no SAPIEN; ``--source auto`` uses the simulator and falls back to
 it (saying why) when the simulator scenario fails.
+
+``--data DIR ...`` takes the panels from recorded datasets instead: the correction and continuation panels
+are frames of Algorithm 1's own D_corr / D_cont episodes (``topovla augment``), with their stored waypoints
+drawn by the function the training loader and the evaluator use, and the PEEK panel is a D_nominal frame
+with the labels PEEK's VLA is trained on. Those are the pictures the policies really learn from; tasks the
+data does not hold fall back to ``--source``.
 """
 
 from __future__ import annotations
@@ -682,6 +688,71 @@ def render_scenario(sc: Scenario, peek_t: int = 0) -> list[dict]:
     return out
 
 
+def _first_episode(datasets: list, source: str, task: str, prompted: bool = False):
+    """The first stored successful ``source`` episode of ``task`` (with a prompt on frame 0 if ``prompted``),
+    in the order of the folders and their manifests: the same panel for the same data on every run."""
+    for ds in datasets:
+        for rec in ds.stored(success_only=True, sources=(source,)):
+            if rec.task != task:
+                continue
+            ep = ds.read(rec, load_env_states=False)
+            if not prompted or int(ep.waypoints_len[0]) > 0:
+                return ep, ds.path(rec)
+    return None, None
+
+
+def data_panels(dirs: list[Path], scale: int = 2) -> dict[str, list[dict]]:
+    """Per task that has Algorithm 1 episodes in the datasets: its correction and continuation panels (the
+    first prompted frame of each kind) and the PEEK panel of its first nominal episode."""
+    from topovla_ms.data.format import Dataset
+    from topovla_ms.data.loader import peek_gripper_closed
+
+    datasets = [Dataset(d) for d in dirs]  # a folder without a manifest: FileNotFoundError naming it
+    tasks = sorted({r.task for ds in datasets for r in ds.stored(sources=("correction", "continuation"))})
+    out: dict[str, list[dict]] = {}
+    labels = {"correction": "h^v correction (cyan)", "continuation": "task continuation (green)"}
+    for task in tasks:
+        items = out.setdefault(task, [])
+        for source, what in labels.items():
+            ep, path = _first_episode(datasets, source, task, prompted=True)
+            if ep is None:
+                continue
+            L = int(ep.waypoints_len[0])
+            wp = torch.from_numpy(ep.waypoints[0, :L].copy())
+            img = draw_prompt(ep.rgb[0], wp, int(ep.prompt_kind[0]))
+            items.append(
+                dict(
+                    name=f"{task}_{source}",
+                    image=panel(ep.rgb[0], img, f"{task}: {what}", scale),
+                    target=format_waypoints(wp),
+                    note=f"Algorithm 1's {source} episode `{path.parent.name}/{path.name}`, frame 0 "
+                    f"(h^v = {int(ep.hv[0])}, h* = {ep.h_star}, {ep.length} steps)",
+                )
+            )
+        ep, path = _first_episode(datasets, "nominal", task)
+        if ep is None or ep.object_points is None:
+            continue
+        cam = Camera(ep.camera_intrinsic, ep.camera_extrinsic, *ep.rgb.shape[1:3])
+        label = peek_labels(
+            torch.from_numpy(ep.ee_pose[..., :3].copy()),
+            torch.from_numpy(ep.object_points.copy()),
+            cam,
+            t=0,
+            gripper_closed=torch.from_numpy(peek_gripper_closed(ep.actions)),
+            cfg=PeekLabelConfig(),
+        )
+        peek_img = draw_peek(ep.rgb[0], label, None)
+        items.append(
+            dict(
+                name=f"{task}_peek",
+                image=panel(ep.rgb[0], peek_img, f"{task}: PEEK (mask + red gradient path)", scale),
+                target=format_peek(label),
+                note=f"PEEK's training label of the nominal episode `{path.parent.name}/{path.name}`, frame 0",
+            )
+        )
+    return out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("docs/prompts"), help="output folder (default docs/prompts)")
     parser.add_argument("--tasks", nargs="+", default=list(SYNTHETIC), choices=list(SYNTHETIC))
@@ -693,6 +764,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="first env seed tried for simulator scenes")
     parser.add_argument("--scale", type=int, default=2, help="panel enlargement factor (nearest neighbour)")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="dataset folders (collect + augment outputs): panels from Algorithm 1's recorded frames",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -709,17 +787,23 @@ def run(args: argparse.Namespace) -> int:
         "time gradient). The *target* is the VLM's text target for the panel.",
         "",
     ]
+    recorded = data_panels(args.data, args.scale) if args.data else {}
     for task in args.tasks:
-        sc = build_scenario(task, args.source, args.seed)
-        lines += [f"## {task} ({sc.source} scene)", ""]
-        lines += [f"- note: {n}" for n in sc.notes]
-        for item in render_scenario(sc):
+        if task in recorded:
+            items, sc = recorded[task], None
+            lines += [f"## {task} (recorded data: {', '.join(str(d) for d in args.data)})", ""]
+        else:
+            sc = build_scenario(task, args.source, args.seed)
+            items = render_scenario(sc)
+            lines += [f"## {task} ({sc.source} scene)", ""]
+            lines += [f"- note: {n}" for n in sc.notes]
+        for item in items:
             path = args.out / f"{item['name']}.png"
             if not cv2.imwrite(str(path), np.ascontiguousarray(item["image"][..., ::-1])):
                 raise OSError(f"could not write {path}")
             print(f"wrote {path}")
             lines += [f"![{item['name']}]({item['name']}.png)", "", f"{item['note']}. Target: `{item['target']}`", ""]
-        if sc.correction_path is None:
+        if sc is not None and sc.correction_path is None:
             lines += [f"No correction panel: {sc.correction_note}.", ""]
     (args.out / "index.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out / 'index.md'}")
