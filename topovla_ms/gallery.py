@@ -688,6 +688,11 @@ def render_scenario(sc: Scenario, peek_t: int = 0) -> list[dict]:
     return out
 
 
+def _short(path: Path) -> str:
+    """An episode file named by its last three path parts (run / dataset / file), not a machine's paths."""
+    return "/".join(path.parts[-3:])
+
+
 def _first_episode(datasets: list, source: str, task: str, prompted: bool = False):
     """The first stored successful ``source`` episode of ``task`` (with a prompt on frame 0 if ``prompted``),
     in the order of the folders and their manifests: the same panel for the same data on every run."""
@@ -725,7 +730,7 @@ def data_panels(dirs: list[Path], scale: int = 2) -> dict[str, list[dict]]:
                     name=f"{task}_{source}",
                     image=panel(ep.rgb[0], img, f"{task}: {what}", scale),
                     target=format_waypoints(wp),
-                    note=f"Algorithm 1's {source} episode `{path.parent.name}/{path.name}`, frame 0 "
+                    note=f"Algorithm 1's {source} episode `{_short(path)}`, frame 0 "
                     f"(h^v = {int(ep.hv[0])}, h* = {ep.h_star}, {ep.length} steps)",
                 )
             )
@@ -747,7 +752,7 @@ def data_panels(dirs: list[Path], scale: int = 2) -> dict[str, list[dict]]:
                 name=f"{task}_peek",
                 image=panel(ep.rgb[0], peek_img, f"{task}: PEEK (mask + red gradient path)", scale),
                 target=format_peek(label),
-                note=f"PEEK's training label of the nominal episode `{path.parent.name}/{path.name}`, frame 0",
+                note=f"PEEK's training label of the nominal episode `{_short(path)}`, frame 0",
             )
         )
     return out
@@ -790,8 +795,16 @@ def run(args: argparse.Namespace) -> int:
     recorded = data_panels(args.data, args.scale) if args.data else {}
     for task in args.tasks:
         if task in recorded:
-            items, sc = recorded[task], None
-            lines += [f"## {task} (recorded data: {', '.join(str(d) for d in args.data)})", ""]
+            items, sc = list(recorded[task]), None
+            lines += [f"## {task} (recorded data)", ""]
+            have = {item["name"] for item in items}
+            missing = [k for k in ("correction", "continuation", "peek") if f"{task}_{k}" not in have]
+            if missing:  # e.g. no continuation episode in the data: that panel from the --source scene
+                sc = build_scenario(task, args.source, args.seed)
+                extra = [item for item in render_scenario(sc) if item["name"] in {f"{task}_{k}" for k in missing}]
+                for item in extra:
+                    item["note"] += f" ({sc.source} scene: the data holds no such episode)"
+                items += extra
         else:
             sc = build_scenario(task, args.source, args.seed)
             items = render_scenario(sc)
