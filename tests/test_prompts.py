@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -624,7 +625,11 @@ def test_question_texts_and_one_way_prompt_layering():
     # one PEEK_KEYS (pack_peek's fields) and one prompt-kind enum
     packed = peek.pack_peek([peek.PeekPrompt((), torch.zeros(0, 2))])
     assert tuple(packed) == peek.PEEK_KEYS
-    assert loader.PEEK_KEYS is sources.PEEK_KEYS is modeling_native.PEEK_KEYS is peek.PEEK_KEYS
+    assert sources.PEEK_KEYS is modeling_native.PEEK_KEYS is peek.PEEK_KEYS
+    assert getattr(loader, "PEEK_KEYS", peek.PEEK_KEYS) is peek.PEEK_KEYS
+    root = Path(peek.__file__).resolve().parents[1]  # the checkout: topovla_ms/ beside tasks/, learners/
+    files = [f for d in ("topovla_ms", "tasks", "planning", "learners") for f in (root / d).rglob("*.py")]
+    assert [f.name for f in files if "PEEK_KEYS = " in f.read_text()] == ["peek.py"]
     assert fmt.PROMPT_KINDS == {k.name.lower(): int(k) for k in prompts.PromptKind}
 
 
