@@ -77,17 +77,17 @@ def spec(name: str) -> PolicySpec:
 
 
 def make_config(name: str, overrides: Mapping[str, Any] | None = None) -> Any:
-    """The config dataclass of ``name`` with ``overrides`` applied (unknown keys are an error)."""
-    import dataclasses
-
-    from topovla_ms.config import check_fields
+    """The config dataclass registered for ``name``, built from ``overrides`` (the run's ``model`` section or a
+    checkpoint's ``config.json``): unknown keys, wrong types and failed checks are a ConfigError naming
+    ``model.<key>``."""
+    from topovla_ms.config import ConfigError, build
 
     cls = _resolve(spec(name).config)
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise ConfigError(f"model: expected a mapping, got {overrides!r}")
     d = dict(overrides or {})
-    d.pop("type", None)
-    if dataclasses.is_dataclass(cls):  # unknown keys and wrong types name `model.<key>` and the expected type
-        d = check_fields(cls, d, "model")
-    return cls.from_dict(d) if hasattr(cls, "from_dict") else cls(**d)
+    d.pop("type", None)  # the registry's name decides the class
+    return build(cls, d, "model")
 
 
 def make_model(name: str, config: Any | None = None) -> Any:

@@ -15,6 +15,7 @@ from typing import Any, Self
 import torch
 from torch import nn
 
+from topovla_ms.config import ConfigError, build, to_dict
 from topovla_ms.learners.checkpoint import (
     load_weights,
     read_config,
@@ -146,14 +147,15 @@ def image_text_tokens(
 
 class NativeCheckpointMixin:
     """``save_pretrained`` / ``from_pretrained`` for a native model built from one dataclass config: the
-    folder holds ``config.to_dict()`` (its ``"type"`` names the model) beside the weights, enough to rebuild
-    it. Subclasses set ``config_class``; a checkpoint of another type is a ValueError, not a silent misload."""
+    folder holds ``topovla_ms.config.to_dict(config)`` (its ``"type"`` names the model) beside the weights,
+    enough to rebuild it (`topovla_ms.config.build`). Subclasses set ``config_class``; a checkpoint of
+    another type is a ValueError, not a silent misload."""
 
     config_class: Any
     config: Any
 
     def save_pretrained(self, path: str | Path) -> None:
-        write_config(path, self.config.to_dict())
+        write_config(path, to_dict(self.config))
         save_weights(self, path)
 
     @classmethod
@@ -162,7 +164,11 @@ class NativeCheckpointMixin:
         d = read_config(path)
         if d["type"] != cls.config_class.type:
             raise ValueError(f"checkpoint {path} holds a {d['type']!r} model, not {cls.config_class.type!r}")
-        model = cls(cls.config_class.from_dict(d))
+        try:
+            cfg = build(cls.config_class, d)
+        except ConfigError as e:  # a config.json this code cannot read: say which one
+            raise ConfigError(f"{path / 'config.json'}: {e}") from None
+        model = cls(cfg)
         load_weights(model, path)
         return model
 

@@ -22,7 +22,7 @@ import random
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from topovla_ms.config import ConfigError, apply_overrides, build, read_yaml, to_dict
 from topovla_ms.learners.checkpoint import LATEST_FILE, load_weights, read_config, resolve_checkpoint
 
 TRAIN_CONFIG_FILE = "train_config.json"
@@ -78,18 +79,6 @@ class TrainConfig:
             raise ValueError("warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["betas"] = list(self.betas)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any], where: str = "train") -> TrainConfig:
-        """Unknown keys and wrong types are a ConfigError naming ``train.<key>`` and the expected type."""
-        from topovla_ms.config import build
-
-        return build(cls, d, where)
 
 
 @dataclass
@@ -239,7 +228,11 @@ def data_generators(data: Any) -> list[torch.Generator]:
 
 
 def _model_config(model: nn.Module) -> dict[str, Any] | None:
+    import dataclasses
+
     cfg = getattr(model, "config", None)
+    if cfg is not None and dataclasses.is_dataclass(cfg):
+        return to_dict(cfg)
     return cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None
 
 
@@ -282,7 +275,7 @@ def save_checkpoint(
     if processor is not None:
         processor.save_pretrained(tmp)
     (tmp / TRAIN_CONFIG_FILE).write_text(
-        json.dumps({"train": cfg.to_dict(), **dict(extra_config or {})}, indent=1, default=str)
+        json.dumps({"train": to_dict(cfg), **dict(extra_config or {})}, indent=1, default=str)
     )
     torch.save(dict(state), tmp / TRAIN_STATE_FILE)
     shutil.rmtree(path, ignore_errors=True)
@@ -659,61 +652,61 @@ def train(
 
 
 # ------------------------------------------------------------------------------------ run configs
-def load_run_config(path: str | Path | None, sets: Iterable[str] = ()) -> dict[str, Any]:
-    """A YAML preset (``policy``, ``model``, ``train``, ``data`` sections) with ``section.key=value``
-    (or top-level ``policy=name``) overrides applied (values parsed as YAML: ``train.lr=1e-4`` is a float)."""
-    import yaml
+@dataclass
+class TrainRunConfig:
+    """One training run, as `topovla train-vla` / `train-vlm` and the pipeline's training stages read it
+    (LeRobot's ``TrainPipelineConfig`` with registered policy configs): ``policy`` names a registered policy
+    (`learners.factory.POLICIES`), whose config dataclass types the ``model`` section (`NativeVLAConfig`,
+    `NativeVLMConfig`, ...); ``train`` is `TrainConfig`; ``data`` is the command's data dataclass
+    (`train_vla.VLADataConfig`, `train_vlm.VLMDataConfig`). Built whole by `build_run`."""
 
-    cfg: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise FileNotFoundError(f"config file does not exist: {p}")
-        try:
-            loaded = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as e:
-            raise ValueError(f"{p}: invalid YAML: {e}") from None
-        if loaded is None:
-            raise ValueError(f"{p}: the config file is empty")
-        if not isinstance(loaded, dict):
-            raise ValueError(f"{p}: a run config must be a mapping, got {type(loaded).__name__}")
-        cfg = loaded
-    for item in sets:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise ValueError(f"override {item!r} must look like section.key=value (or policy=name)")
-        node = cfg
-        *parents, leaf = key.split(".")
-        for part in parents:
-            if node.get(part) is None:  # absent or `null` in the preset: start the section
-                node[part] = {}
-            node = node[part]
-            if not isinstance(node, dict):
-                raise ValueError(f"override {item!r}: {part!r} is not a section")
-        try:
-            node[leaf] = yaml.safe_load(value)
-        except yaml.YAMLError:
-            node[leaf] = value  # not YAML: the string itself (its type is checked with the section)
+    policy: str
+    model: Any
+    train: TrainConfig
+    data: Any
+
+
+def load_run_config(path: str | Path | None, sets: Iterable[str] = ()) -> dict[str, Any]:
+    """A run preset (``policy``, ``model``, ``train``, ``data`` sections) as plain data, with ``--set
+    section.key=value`` overrides applied (values parsed as YAML: ``train.lr=1e-4`` is a float) and every
+    section present; `build_run` types and checks it whole."""
+    cfg = read_yaml(path) if path is not None else {}
+    for section in ("model", "train", "data"):  # before the flags write into them
+        if cfg.get(section) is not None and not isinstance(cfg[section], Mapping):
+            raise ConfigError(f"{path}: {section}: expected a mapping, got {cfg[section]!r}")
+    cfg = apply_overrides(cfg, list(sets))
     for section in ("model", "train", "data"):
         if cfg.get(section) is None:
             cfg[section] = {}
-    check_run_sections(cfg, where=str(path) if path is not None else "run config")
     return cfg
 
 
-RUN_SECTIONS = ("policy", "model", "train", "data")
+def build_run(run: Mapping[str, Any], data_cls: type, *, default_policy: str, where: str = "") -> TrainRunConfig:
+    """The typed `TrainRunConfig` of a plain run config: unknown sections or keys, wrong types and failed
+    checks are one `ConfigError` naming the key path (prefixed with ``where``, e.g. the preset file)."""
+    from topovla_ms.learners.factory import make_config
+
+    def fail(msg: str) -> ConfigError:
+        return ConfigError(f"{where}: {msg}" if where else msg)
+
+    if not isinstance(run, Mapping):
+        raise fail(f"a run config must be a mapping, got {type(run).__name__}")
+    names = [f.name for f in fields(TrainRunConfig)]
+    unknown = sorted(set(run) - set(names))
+    if unknown:  # a misspelt section (``trian:``) is an error, not a silent default run
+        raise fail(f"unknown top-level section(s) {unknown}; valid: {names}")
+    policy = run.get("policy", default_policy)
+    if not isinstance(policy, str):
+        raise fail(f"policy: expected a string (a policy name), got {policy!r}")
+    try:
+        train_cfg = build(TrainConfig, _section(run, "train"), "train")
+        data = build(data_cls, _section(run, "data"), "data")
+        model = make_config(policy, _section(run, "model"))
+    except (ConfigError, KeyError) as e:
+        raise fail(e.args[0] if isinstance(e, KeyError) else str(e)) from None
+    return TrainRunConfig(policy=policy, model=model, train=train_cfg, data=data)
 
 
-def check_run_sections(run: Mapping[str, Any], where: str = "run config") -> None:
-    """A run config has only ``policy`` (a name) and the ``model`` / ``train`` / ``data`` mappings: a
-    misspelt section (``trian:``) is an error, not a silent default run."""
-    from topovla_ms.config import ConfigError
-
-    unknown = sorted(set(run) - set(RUN_SECTIONS))
-    if unknown:
-        raise ConfigError(f"{where}: unknown top-level section(s) {unknown}; valid: {list(RUN_SECTIONS)}")
-    if "policy" in run and not isinstance(run["policy"], str):
-        raise ConfigError(f"{where}: policy: expected a string (a policy name), got {run['policy']!r}")
-    for section in ("model", "train", "data"):
-        if not isinstance(run.get(section, {}), Mapping):
-            raise ConfigError(f"{where}: {section}: expected a mapping, got {run[section]!r}")
+def _section(run: Mapping[str, Any], name: str) -> Any:
+    value = run.get(name)
+    return {} if value is None else value

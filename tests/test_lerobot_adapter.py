@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from topovla_ms.config import build, to_dict
 from topovla_ms.learners.vla import lerobot_pi0 as lp
 from topovla_ms.learners.vla.lerobot_pi0 import LeRobotPiConfig, compute_stats
 from topovla_ms.policies import PolicyObservation, VLAPolicy
@@ -61,7 +62,7 @@ def test_config_and_stats_validation():
     with pytest.raises(ValueError, match="32"):
         LeRobotPiConfig(action_dim=40)
     with pytest.raises(ValueError, match="unknown"):
-        LeRobotPiConfig.from_dict({"lora_rank": 4})
+        build(LeRobotPiConfig, {"lora_rank": 4})
     st = _stats()
     assert set(st) == {"observation.state", "action"}
     assert len(st["action"]["q99"]) == A and all(hi > lo for hi, lo in zip(st["action"]["q99"], st["action"]["q01"]))
@@ -266,7 +267,7 @@ def test_fine_tune_from_checkpoint_on_lerobot_dataset(base, tmp_path):
     assert (res.checkpoint / "adapter").is_dir() and (res.checkpoint / "stats.json").is_file()
     again = lp.LeRobotPiPolicy(_cfg(base), stats)
     res2 = train.train(
-        again, lp.lerobot_batches(ds, 4), train.TrainConfig(**{**cfg.to_dict(), "steps": 4}), resume=True
+        again, lp.lerobot_batches(ds, 4), train.TrainConfig(**{**to_dict(cfg), "steps": 4}), resume=True
     )
     assert res2.step == 4 and len(res2.losses) == 1
     loaded = lp.LeRobotPiPolicy.from_pretrained(tmp_path / "run")

@@ -110,10 +110,11 @@ def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
     """A typo in a shipped preset must fail here, not an hour into a run."""
     from topovla_ms.augment import AugmentConfig
     from topovla_ms.collect import CollectConfig
-    from topovla_ms.config import load_config
+    from topovla_ms.config import build, load_config
     from topovla_ms.evaluate import EvalConfig
     from topovla_ms.learners.factory import make_config
     from topovla_ms.learners.train import TrainConfig
+    from topovla_ms.pipeline import check_section
 
     cfg = resolve_config(ROOT / path, base_dir=ROOT)
     stages = {s.name: s.section for s in build_stages(cfg)}
@@ -130,13 +131,12 @@ def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
     ):
         if name in stages:
             make_config(stages[name]["policy"], stages[name]["model"])
-            TrainConfig.from_dict(stages[name]["train"])
+            build(TrainConfig, stages[name]["train"], "train")
+            check_section(name, stages[name])  # the whole section: TrainRunConfig + the stage's own keys
     if "train_vlm" in stages:
-        from topovla_ms.pipeline import HV_CONFIG_KEYS
         from topovla_ms.train_vlm import check_data_section
 
         check_data_section(stages["train_vlm"].get("data", {}))
-        assert set(stages["train_vlm"].get("hv_configurations") or {}) <= HV_CONFIG_KEYS
     ev = dict(stages["evaluate"])
     ev.pop("methods")
     load_config(EvalConfig, ev)

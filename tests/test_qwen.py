@@ -12,6 +12,7 @@ import torch
 pytest.importorskip("transformers", reason="Qwen3-VL adapter needs the dev/qwen extra (transformers>=5, peft)")
 pytest.importorskip("peft", reason="Qwen3-VL adapter needs the dev/qwen extra (transformers>=5, peft)")
 
+from topovla_ms.config import to_dict
 from topovla_ms.learners import hf_compat
 from topovla_ms.learners.vlm import qwen
 from topovla_ms.learners.vlm.configuration_qwen import QwenVLMConfig
@@ -271,7 +272,7 @@ def test_shared_training_loop(tiny_dir, tmp_path):
     res = train_mod.train(m, [_batch()], cfg)
     assert res.step == 3 and res.checkpoint is not None and (res.checkpoint / "adapter").is_dir()
     m2 = QwenVLM.from_pretrained(tiny_dir, lora_dropout=0.0)
-    res2 = train_mod.train(m2, [_batch()], train_mod.TrainConfig(**{**cfg.to_dict(), "steps": 4}), resume=True)
+    res2 = train_mod.train(m2, [_batch()], train_mod.TrainConfig(**{**to_dict(cfg), "steps": 4}), resume=True)
     assert res2.step == 4 and len(res2.losses) == 1
     loaded = QwenVLM.from_pretrained(tmp_path / "run")
     assert loaded.config.model_path == str(tiny_dir)

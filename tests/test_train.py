@@ -10,6 +10,7 @@ import torch
 from _learner_synthetic import RepeatSampler, synthetic_examples
 from torch import nn
 
+from topovla_ms.config import build
 from topovla_ms.learners.checkpoint import save_weights, write_config
 from topovla_ms.learners.train import TrainConfig, plot_loss_curve, train, warmup_cosine
 
@@ -56,7 +57,7 @@ def test_config_errors():
     with pytest.raises(ValueError, match="precision"):
         TrainConfig(precision="fp8")
     with pytest.raises(ValueError, match="unknown"):
-        TrainConfig.from_dict({"stepz": 3})
+        build(TrainConfig, {"stepz": 3}, "train")
     with pytest.raises(ValueError, match="lr"):
         TrainConfig(lr=float("nan"))
 

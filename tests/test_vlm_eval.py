@@ -228,16 +228,13 @@ def test_shipped_pipeline_presets_give_eval_vlm_a_valid_section(preset):
     from pathlib import Path
 
     from topovla_ms.pipeline import build_stages, resolve_config
-    from topovla_ms.vlm_eval import EVAL_VLM_KEYS
+    from topovla_ms.vlm_eval import check_eval_vlm_section
 
     root = Path(__file__).resolve().parents[1]
     cfg = resolve_config(root / preset)
     stage = next(s for s in build_stages(cfg) if s.name == "eval_vlm")
-    assert stage.section["task"] == cfg["task"] and set(stage.section) <= EVAL_VLM_KEYS
-    from topovla_ms.vlm_eval import set_plan
-
-    sec = {k: v for k, v in stage.section.items() if k not in ("task", "split", "sets", "data", "batch_size")}
-    set_plan(cfg["task"], sec, stage.section.get("sets"))  # unknown sets / keys fail here, not after training
+    assert stage.section["task"] == cfg["task"]
+    check_eval_vlm_section(stage.section)  # EvalVLMConfig + every set's SetConfig: fails here, not after training
     # the pi_base rollout set reads pi_base as well
     assert list(stage.deps) == (
         ["train_base", "train_vlm"] if "rollout" in (stage.section.get("sets") or {}) else ["train_vlm"]

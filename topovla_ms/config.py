@@ -112,6 +112,10 @@ def _build(cls: type[T], data: Mapping[str, Any], where: str) -> T:
         return cls(**kwargs)
     except TypeError as e:  # a required field without a value
         raise ConfigError(f"{where or cls.__name__}: {e}") from None
+    except ConfigError:
+        raise
+    except ValueError as e:  # a __post_init__ check: name the section it is about
+        raise ConfigError(f"{where}: {e}" if where else str(e)) from None
 
 
 def build(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
@@ -133,6 +137,48 @@ def check_fields(cls: type, data: Mapping[str, Any], where: str = "") -> dict[st
     if unknown:
         raise ConfigError(f"{where or cls.__name__}: unknown key(s) {unknown}; valid keys: {sorted(fields)}")
     return {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+
+
+def set_path(tree: dict, dotted: str, value: Any) -> None:
+    """`tree["a"]["b"] = value` for `dotted = "a.b"`, starting absent (or null) sections."""
+    _set_path(tree, dotted, value)
+
+
+def apply_overrides(tree: Mapping[str, Any], overrides: Sequence[str] | Mapping[str, Any] | None) -> dict[str, Any]:
+    """A copy of the plain `tree` with `--set a.b=c` overrides applied (values parsed as YAML)."""
+    import copy
+
+    out = copy.deepcopy(dict(tree))
+    for key, value in parse_overrides(overrides).items():
+        _set_path(out, key, value)
+    return out
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """A YAML config file's top-level mapping; a missing, empty, unparsable or non-mapping file is one line
+    naming the file (an empty file is a mistake, a wrong path or a truncated copy, not "all defaults")."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    try:
+        loaded = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(e).split())}") from None
+    if loaded is None:
+        raise ConfigError(f"{path}: the config file is empty")
+    if not isinstance(loaded, Mapping):
+        raise ConfigError(f"{path}: the top level must be a mapping, got {type(loaded).__name__}")
+    return dict(loaded)
+
+
+def check_exists(paths: Any, where: str, *, kind: str = "path") -> None:
+    """Every input path named by the config key `where` (one path or a list) exists, else one ConfigError
+    naming the key and the path: a typo in a data folder is found at load, not after model set-up."""
+    items = [paths] if isinstance(paths, (str, Path)) else list(paths or [])
+    for i, p in enumerate(items):
+        if not Path(p).exists():
+            key = where if isinstance(paths, (str, Path)) else f"{where}[{i}]"
+            raise ConfigError(f"{key}: {kind} {p} does not exist")
 
 
 def _set_path(tree: dict, dotted: str, value: Any) -> None:
@@ -162,7 +208,10 @@ def parse_overrides(overrides: Sequence[str] | Mapping[str, Any] | None) -> dict
         key = key.strip()
         if not key:
             raise ConfigError(f"override {item!r} has an empty key")
-        out[key] = yaml.safe_load(raw) if raw.strip() else ""
+        try:
+            out[key] = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:  # not YAML (`a: b`): the string itself, its type checked with its section
+            out[key] = raw
     return out
 
 
@@ -201,19 +250,8 @@ def load_config(
     elif isinstance(path_or_dict, Mapping):
         data = to_dict(dict(path_or_dict))
     else:
-        path = Path(path_or_dict)
-        source = str(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file not found: {path}")
-        try:
-            loaded = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: invalid YAML: {e}") from None
-        if loaded is None:  # an empty file is a mistake (a wrong path, a truncated copy), not "all defaults"
-            raise ConfigError(f"{path}: the config file is empty")
-        if not isinstance(loaded, Mapping):
-            raise ConfigError(f"{path}: the top level must be a mapping, got {type(loaded).__name__}")
-        data = dict(loaded)
+        source = str(path_or_dict)
+        data = read_yaml(path_or_dict)
     for key, value in parse_overrides(overrides).items():
         _set_path(data, key, value)
     try:

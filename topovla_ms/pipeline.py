@@ -16,9 +16,10 @@ import copy
 import json
 import shutil
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 
@@ -38,7 +39,57 @@ STAGE_NAMES = (
     "train_peek_vla_dtrain",
     "evaluate",
 )
-TOP_LEVEL_KEYS = {"out_dir", "task", "seed", "jobs", *STAGE_NAMES}
+VLM_STAGES = ("train_vlm", "train_peek_vlm", "train_peek_vlm_dtrain")
+TRAIN_STAGES = ("train_base", "train_vla", "train_peek_vla", "train_peek_vla_dtrain", *VLM_STAGES)
+
+
+@dataclass
+class PipelineConfig:
+    """The top level of a pipeline YAML. Each stage section is that stage's own config tree, typed when the
+    pipeline is checked (`check_section`): `collect.CollectConfig`, `augment.AugmentConfig`, a
+    `learners.train.TrainRunConfig` (+ `TrainVLAStage` / `TrainVLMStage`) per training stage,
+    `vlm_eval.EvalVLMConfig`, `evaluate.EvalConfig` + ``methods``. A ``preset:`` key in a section names a
+    YAML file the section is written over (`resolve_config`)."""
+
+    out_dir: str = "runs/quickstart"
+    task: str = "box_pickup"
+    seed: int = 0  # pipeline seed 0-9 (topovla_ms.splits.apply_pipeline_seed)
+    jobs: int = 1  # stages run at once when independent
+    collect: dict[str, Any] | None = None
+    train_base: dict[str, Any] | None = None
+    augment: dict[str, Any] | None = None
+    train_vlm: dict[str, Any] | None = None
+    eval_vlm: dict[str, Any] | None = None
+    train_vla: dict[str, Any] | None = None
+    train_peek_vlm: dict[str, Any] | None = None
+    train_peek_vla: dict[str, Any] | None = None
+    train_peek_vlm_dtrain: dict[str, Any] | None = None
+    train_peek_vla_dtrain: dict[str, Any] | None = None
+    evaluate: dict[str, Any] | None = None
+
+
+@dataclass
+class TrainVLAStage:
+    """What the pipeline's ``train_vla`` section adds to a VLA run config."""
+
+    init: Literal["scratch", "base"] = "scratch"  # base: fine-tune pi_base (its weights and statistics)
+
+
+@dataclass
+class TrainVLMStage:
+    """What the pipeline's ``train_vlm`` section adds to a VLM run config."""
+
+    hv_configurations: dict[str, Any] | None = None  # `vlm_eval.HvConfigurationsConfig` keys
+
+    def __post_init__(self) -> None:
+        if self.hv_configurations:
+            from topovla_ms.config import check_fields
+            from topovla_ms.vlm_eval import HvConfigurationsConfig
+
+            self.hv_configurations = check_fields(HvConfigurationsConfig, self.hv_configurations, "hv_configurations")
+
+
+STAGE_KEYS: dict[str, type] = {"train_vla": TrainVLAStage, "train_vlm": TrainVLMStage}
 
 
 # ------------------------------------------------------------------------------------------ config
@@ -54,18 +105,9 @@ def _deep_update(base: dict, over: Mapping) -> dict:
 
 
 def _read_yaml(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path} is not valid YAML: {e}") from e
-    if data is None:  # an empty file is a mistake (a wrong path, a truncated copy), not "nothing to do"
-        raise ValueError(f"{path}: the config file is empty")
-    if not isinstance(data, dict):
-        raise ValueError(f"{path} must hold a mapping at the top level")
-    return data
+    from topovla_ms.config import read_yaml
+
+    return read_yaml(path)
 
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -81,11 +123,18 @@ def _find_preset(preset: str, roots: list[Path]) -> Path:
     raise FileNotFoundError(f"preset {preset} not found under {[str(r) for r in roots]}")
 
 
-def resolve_config(path_or_dict: str | Path | Mapping[str, Any], base_dir: Path | None = None) -> dict:
-    """Load the pipeline YAML and inline each stage's `preset` file, so the result is self-contained.
+def resolve_config(
+    path_or_dict: str | Path | Mapping[str, Any],
+    base_dir: Path | None = None,
+    overrides: Sequence[str] | Mapping[str, Any] | None = None,
+) -> dict:
+    """Load the pipeline YAML and inline each stage's `preset` file, so the result is self-contained, then
+    apply ``--set a.b=c`` overrides to the resolved tree (``evaluate.trials=60``, ``train_vla.train.steps=5``).
 
     Relative presets are looked up in `base_dir` (default: the working directory), then beside the config
     file's folder's parent (presets are written relative to the repository root), then in this checkout."""
+    from topovla_ms.config import apply_overrides, check_fields
+
     roots = [base_dir or Path.cwd()]
     if isinstance(path_or_dict, Mapping):
         cfg = copy.deepcopy(dict(path_or_dict))
@@ -93,9 +142,7 @@ def resolve_config(path_or_dict: str | Path | Mapping[str, Any], base_dir: Path 
         cfg = _read_yaml(path_or_dict)
         roots.append(Path(path_or_dict).resolve().parent.parent)
     roots.append(REPO_ROOT)
-    unknown = set(cfg) - TOP_LEVEL_KEYS
-    if unknown:
-        raise ValueError(f"unknown pipeline config keys {sorted(unknown)}; allowed: {sorted(TOP_LEVEL_KEYS)}")
+    _check_top_level(cfg)
     for stage in STAGE_NAMES:
         section = cfg.get(stage)
         if section is None:
@@ -107,10 +154,21 @@ def resolve_config(path_or_dict: str | Path | Mapping[str, Any], base_dir: Path 
         if preset is not None:
             section = _deep_update(_read_yaml(_find_preset(preset, roots)), section)
         cfg[stage] = section
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
+        _check_top_level(cfg)
+    check_fields(PipelineConfig, cfg)  # the top level's types; each stage's section is checked by its stage
     cfg.setdefault("task", "box_pickup")
     cfg.setdefault("seed", 0)
     cfg.setdefault("out_dir", "runs/quickstart")
     return cfg
+
+
+def _check_top_level(cfg: Mapping[str, Any]) -> None:
+    allowed = [f.name for f in fields(PipelineConfig)]
+    unknown = sorted(set(cfg) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown pipeline config keys {unknown}; allowed: {allowed}")
 
 
 # ------------------------------------------------------------------------------------------ stages
@@ -182,37 +240,16 @@ def _training_sets(inputs: Mapping[str, Path]) -> list[Path]:
     return dirs
 
 
-HV_CONFIG_KEYS = {
-    "task",
-    "configurations",
-    "seed",
-    "share",
-    "image_size",
-    "mismatch_prob",
-    "oracle_steps",
-    "action_noise",
-    "random_steps",
-    "random_scale",
-    "domain_randomization",
-    "env_kwargs",
-}
-
-
 def _stage_train_vlm(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
     """f_hv and f_way on D_train; with ``hv_configurations`` also h^v-only rows from that many random
     simulator-labelled configurations (sampled into ``out/hv_configs``, seeds disjoint from eval_vlm's)."""
-    section = copy.deepcopy(section)
-    hv_cfg = section.pop("hv_configurations", None)
+    section, own = split_train_section("train_vlm", section)
+    hv_cfg = own.hv_configurations
     summary: dict[str, Any] = {}
     if hv_cfg:
         from topovla_ms.vlm_eval import default_mismatch_prob, sample_configurations
 
         hv_cfg = dict(hv_cfg)
-        unknown = set(hv_cfg) - HV_CONFIG_KEYS
-        if unknown:
-            raise ValueError(
-                f"train_vlm.hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}"
-            )
         task = hv_cfg.pop("task")
         share = float(hv_cfg.pop("share", 0.25))
         n = int(hv_cfg.pop("configurations", 200))
@@ -236,12 +273,9 @@ def _stage_train_vla(section: dict, inputs: Mapping[str, Path], out: Path) -> di
     """Ours' VLA on D_train. ``init: scratch`` initialises it like the base policy (from scratch / the
     pretrained backbone); ``init: base`` fine-tunes pi_base (its weights and normalisation statistics), so
     the nominal skill is kept and the extra steps go to the prompted frames (docs/LEARNERS.md)."""
-    section = copy.deepcopy(section)
-    init = section.pop("init", "scratch")
-    if init not in ("scratch", "base"):
-        raise ValueError(f"train_vla.init must be 'scratch' or 'base', got {init!r}")
+    section, own = split_train_section("train_vla", section)
     return _train(
-        "vla", section, _training_sets(inputs), out, init_from=inputs["train_base"] if init == "base" else None
+        "vla", section, _training_sets(inputs), out, init_from=inputs["train_base"] if own.init == "base" else None
     )
 
 
@@ -254,12 +288,9 @@ def _stage_train_peek_vla(section: dict, inputs: Mapping[str, Path], out: Path) 
 
 
 def _stage_evaluate(section: dict, inputs: Mapping[str, Path], out: Path) -> dict:
-    from topovla_ms.config import load_config
-    from topovla_ms.evaluate import EvalConfig, MethodSpec, evaluate
+    from topovla_ms.evaluate import MethodSpec, evaluate
 
-    section = dict(section)
-    names = list(section.pop("methods", ["base", "peek", "ours"]))
-    cfg = load_config(EvalConfig, section)
+    names, cfg = evaluate_config(section)
     ckpt = {k: str(v) for k, v in inputs.items()}
     specs = []
     for name in names:
@@ -368,66 +399,76 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
 _VALIDATE_DIR = "<checked before the run>"  # stand-in for paths only known when a stage runs
 
 
-def validate_stages(stages: list[Stage]) -> None:
-    """Check every stage's whole section before any stage runs, so a typo in a late section
-    (``evaluate.trails``) stops the run at once instead of after hours of earlier stages."""
+def split_train_section(name: str, section: Mapping[str, Any]) -> tuple[dict, Any]:
+    """A training stage's section -> (its plain run config, the stage's own keys typed: `STAGE_KEYS`)."""
+    from topovla_ms.config import build
+
+    run = copy.deepcopy(dict(section))
+    cls = STAGE_KEYS.get(name)
+    own = {f.name: run.pop(f.name) for f in fields(cls) if f.name in run} if cls else {}
+    return run, build(cls, own) if cls else None
+
+
+def evaluate_config(section: Mapping[str, Any]) -> tuple[list[str], Any]:
+    """The ``evaluate`` section -> (method names, `EvalConfig`)."""
+    from topovla_ms.config import ConfigError, load_config
+    from topovla_ms.evaluate import METHODS, EvalConfig
+
+    s = dict(section)
+    methods = s.pop("methods", ["base", "peek", "ours"])
+    bad = [m for m in methods if m not in METHODS] if isinstance(methods, list) else [methods]
+    if bad:
+        raise ConfigError(f"methods: unknown method(s) {bad}; known: {list(METHODS)}")
+    return list(methods), load_config(EvalConfig, s)
+
+
+def check_section(name: str, section: Mapping[str, Any]) -> Any:
+    """One stage's resolved section built into its typed config, the way the stage builds it, with stand-ins
+    for the folders only known when it runs: unknown keys, wrong types and failed checks raise here."""
     from topovla_ms.config import load_config
 
+    s = copy.deepcopy(dict(section))
+    if name == "collect":
+        from topovla_ms.collect import CollectConfig
+
+        return load_config(CollectConfig, {**s, "out": _VALIDATE_DIR, "resume": True})
+    if name == "augment":
+        from topovla_ms.augment import AugmentConfig
+
+        return load_config(AugmentConfig, {**s, "out": _VALIDATE_DIR, "resume": True, "policy": "oracle"})
+    if name in TRAIN_STAGES:
+        run, own = split_train_section(name, s)
+        for key, sub, value in (("data", "dirs", [_VALIDATE_DIR]), ("train", "output_dir", _VALIDATE_DIR)):
+            if run.get(key) is None:
+                run[key] = {}
+            if isinstance(run[key], Mapping):  # (anything else is reported by check_run)
+                run[key] = {**run[key], sub: value}
+        if name in VLM_STAGES:
+            from topovla_ms.train_vlm import check_run
+        else:
+            from topovla_ms.train_vla import check_run
+        return check_run(run), own
+    if name == "eval_vlm":
+        from topovla_ms.vlm_eval import check_eval_vlm_section
+
+        return check_eval_vlm_section(s)
+    if name == "evaluate":
+        return evaluate_config(s)
+    raise ValueError(f"unknown stage {name!r}")
+
+
+def validate_stages(stages: list[Stage], where: str = "") -> None:
+    """Check every stage's whole section before any stage runs (`check_section`), so a typo in a late
+    section (``evaluate.trails``) stops the run at once instead of after hours of earlier stages."""
     if not stages:
         raise ValueError(f"the pipeline config has no stage section; nothing to run (stages: {', '.join(STAGE_NAMES)})")
     for stage in stages:
-        s = copy.deepcopy(dict(stage.section))
         try:
-            if stage.name == "collect":
-                from topovla_ms.collect import CollectConfig
-
-                load_config(CollectConfig, {**s, "out": _VALIDATE_DIR, "resume": True})
-            elif stage.name == "augment":
-                from topovla_ms.augment import AugmentConfig
-
-                load_config(AugmentConfig, {**s, "out": _VALIDATE_DIR, "resume": True, "policy": "oracle"})
-            elif stage.name in (
-                "train_base",
-                "train_vla",
-                "train_peek_vla",
-                "train_vlm",
-                "train_peek_vlm",
-                "train_peek_vla_dtrain",
-                "train_peek_vlm_dtrain",
-            ):
-                if stage.name == "train_vla" and s.pop("init", "scratch") not in ("scratch", "base"):
-                    raise ValueError(f"init must be 'scratch' or 'base', got {stage.section['init']!r}")
-                hv_cfg = s.pop("hv_configurations", None)
-                if hv_cfg:
-                    unknown = set(hv_cfg) - HV_CONFIG_KEYS
-                    if unknown:
-                        raise ValueError(
-                            f"hv_configurations: unknown keys {sorted(unknown)}; known: {sorted(HV_CONFIG_KEYS)}"
-                        )
-                s.setdefault("data", {})["dirs"] = [_VALIDATE_DIR]
-                s.setdefault("train", {})["output_dir"] = _VALIDATE_DIR
-                if stage.name in ("train_vlm", "train_peek_vlm", "train_peek_vlm_dtrain"):
-                    from topovla_ms.train_vlm import check_run
-                else:
-                    from topovla_ms.train_vla import check_run
-                check_run(s, where="section")
-            elif stage.name == "eval_vlm":
-                from topovla_ms.vlm_eval import EVAL_VLM_KEYS
-
-                unknown = set(s) - EVAL_VLM_KEYS
-                if unknown or "task" not in s:
-                    raise ValueError(f"needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
-            elif stage.name == "evaluate":
-                from topovla_ms.evaluate import METHODS, EvalConfig
-
-                methods = s.pop("methods", ["base", "peek", "ours"])
-                bad = [m for m in methods if m not in METHODS] if isinstance(methods, list) else [methods]
-                if bad:
-                    raise ValueError(f"methods: unknown method(s) {bad}; known: {list(METHODS)}")
-                load_config(EvalConfig, s)
+            check_section(stage.name, stage.section)
         except (ValueError, KeyError, TypeError) as e:
             msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
-            raise ValueError(f"pipeline section {stage.name!r}: {msg}") from None
+            prefix = f"{where}: " if where else ""
+            raise ValueError(f"{prefix}pipeline section {stage.name!r}: {msg}") from None
 
 
 def run_pipeline(
@@ -438,14 +479,17 @@ def run_pipeline(
     force: list[str] = (),
     jobs: int | None = None,
     seed: int | None = None,
+    overrides: Sequence[str] | Mapping[str, Any] | None = None,
 ) -> list[StageOutcome]:
     """Run (or resume) the pipeline; `jobs` stages may run at once (default: the config's `jobs`, else 1);
-    `seed`: the pipeline seed, overriding the config's (`topovla_ms.splits.apply_pipeline_seed`)."""
-    cfg = resolve_config(config)
+    `seed`: the pipeline seed, overriding the config's (`topovla_ms.splits.apply_pipeline_seed`);
+    `overrides`: ``--set a.b=c`` on the resolved tree (`resolve_config`)."""
+    cfg = resolve_config(config, overrides=overrides)
     if seed is not None:
         cfg["seed"] = seed
     stages = build_stages(cfg)
-    validate_stages(stages)  # the whole config, before anything runs or is written
+    # the whole config, before anything runs or is written
+    validate_stages(stages, where="" if isinstance(config, Mapping) else str(config))
     jobs = cfg.get("jobs", 1) if jobs is None else jobs
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
@@ -475,6 +519,14 @@ def run_pipeline(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=DEFAULT_CONFIG, help="pipeline YAML (default: %(default)s)")
     p.add_argument("--out", help="output folder (default: the config's out_dir)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any entry of the resolved config (presets inlined), e.g. --set evaluate.trials=60",
+    )
     p.add_argument("--only", action="append", choices=STAGE_NAMES, help="run only this stage (repeatable)")
     p.add_argument("--force", action="append", default=[], choices=STAGE_NAMES, help="re-run this stage")
     p.add_argument("--jobs", type=int, help="stages run at once when independent (default: the config's jobs)")
@@ -488,7 +540,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     outcomes = run_pipeline(
-        args.config, out_dir=args.out, only=args.only, force=args.force, jobs=args.jobs, seed=args.seed
+        args.config,
+        out_dir=args.out,
+        only=args.only,
+        force=args.force,
+        jobs=args.jobs,
+        seed=args.seed,
+        overrides=list(args.overrides),
     )
     print("\n[pipeline] stages:")
     for o in outcomes:

@@ -13,13 +13,15 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from topovla_ms.config import ConfigError, build, check_exists, to_dict
 from topovla_ms.learners.train import (
-    TrainConfig,
     TrainResult,
-    check_run_sections,
+    TrainRunConfig,
+    build_run,
     claim_output_dir,
     find_resume_checkpoint,
     load_run_config,
@@ -42,42 +44,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
 
-DATA_KEYS = {
-    "dirs",
-    "lerobot",
-    "lerobot_share",
-    "sources",
-    "success_only",
-    "draw_prompts",
-    "stats_batches",
-    "scratch_dir",
-    "max_waypoints",
-    "prompts",
-    "nominal_share",
-    "stats",
-}
+@dataclass
+class VLADataConfig:
+    """The ``data`` section of a VLA run (`train_vla`): which frames a batch holds and how they are drawn."""
+
+    dirs: list[str] = field(default_factory=list)  # dataset folders (--data)
+    lerobot: list[str] = field(default_factory=list)  # LeRobot v3 folders (--lerobot), e.g. real recordings
+    lerobot_share: float | None = None  # LeRobot rows per batch when both kinds are given; None: by their sizes
+    sources: list[str] | None = None  # episode sources kept (nominal, correction, continuation); None: all
+    success_only: bool = True  # only successful episodes (segments) are read
+    draw_prompts: bool = True  # draw the stored prompts (ours or PEEK's) into the sampled images
+    stats_batches: int = 16  # batches the normalisation statistics are computed on (fresh runs)
+    scratch_dir: str | None = None  # where the loader spills decoded frames; None: memory
+    max_waypoints: int = 16  # waypoint slots per frame (zero-padded)
+    prompts: Literal["ours", "peek", "none"] = "ours"  # ours: waypoint arrows; peek: PEEK masks + paths
+    nominal_share: float | None = None  # fixed share of nominal rows per batch on D_train (`_nominal_mix`)
+    # a fine-tuned model keeps its checkpoint's normalisation statistics, or recomputes them on this data
+    stats: Literal["checkpoint", "data"] = "checkpoint"
+
+    def __post_init__(self) -> None:
+        if self.prompts != "ours" and self.lerobot:
+            raise ValueError(
+                "lerobot: LeRobot recordings carry the images they were exported with; use them with prompts='ours'"
+            )
+        if self.nominal_share is not None and not 0.0 < self.nominal_share < 1.0:
+            raise ValueError(f"nominal_share must be a number in (0, 1) or null, got {self.nominal_share!r}")
 
 
-def check_data_section(data: Mapping[str, Any]) -> None:
-    """Unknown keys are errors, so a typo (or an unsupported mode) never silently trains something else."""
-    unknown = set(data) - DATA_KEYS
-    if unknown:
-        raise ValueError(f"unknown data keys {sorted(unknown)}; known: {sorted(DATA_KEYS)}")
-    prompts = data.get("prompts", "ours")
-    if prompts not in ("ours", "peek", "none"):
-        raise ValueError(
-            f"data.prompts must be 'ours' (waypoint arrows), 'peek' (PEEK masks + paths) or 'none', got {prompts!r}"
-        )
-    if prompts != "ours" and data.get("lerobot"):
-        raise ValueError("LeRobot recordings carry the images they were exported with; use them with prompts='ours'")
-    if data.get("stats", "checkpoint") not in ("checkpoint", "data"):
-        raise ValueError(
-            f"data.stats must be 'checkpoint' (a fine-tuned model keeps its checkpoint's normalisation "
-            f"statistics) or 'data' (recomputed on this run's data), got {data.get('stats')!r}"
-        )
-    share = data.get("nominal_share")
-    if share is not None and not (isinstance(share, (int, float)) and 0.0 < float(share) < 1.0):
-        raise ValueError(f"data.nominal_share must be a number in (0, 1) or null, got {share!r}")
+def check_data_section(data: Mapping[str, Any]) -> VLADataConfig:
+    """The typed data section (unknown keys, wrong types and bad modes are one ConfigError naming them)."""
+    return build(VLADataConfig, data, "data")
 
 
 def _world_size() -> int:
@@ -88,41 +84,43 @@ def build_vla_data(
     model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int, processor_from: Path | None = None
 ):
     """-> (sampler, processor, dataset description). Statistics come from ``processor_from`` (resume /
-    fine-tune) when given, else from ``data.stats_batches`` sampled batches."""
+    fine-tune) when given, else from ``data.stats_batches`` sampled batches. ``data``: a `VLADataConfig`
+    (or its plain mapping)."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
     from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, lerobot_frames
     from topovla_ms.learners.text import HashTokenizer
     from topovla_ms.learners.vla.processor import Processor
 
+    if not isinstance(data, VLADataConfig):
+        data = check_data_section(data)
     size = int(model_cfg.image_size)
-    dirs, lerobot = list(data.get("dirs") or []), list(data.get("lerobot") or [])
+    dirs, lerobot = list(data.dirs), list(data.lerobot)
     if not dirs and not lerobot:
         raise ValueError("no training data: give --data dataset folders and/or --lerobot LeRobot folders")
     instructions: list[str] = []
     samplers, sizes, described = [], [], {}
     # when both kinds of data are given, each batch holds a fixed share of LeRobot rows
-    share = data.get("lerobot_share")
+    share = data.lerobot_share
     counts = (
         MixedSampler.split(batch_size, [1 - float(share), float(share)])
         if dirs and lerobot and share is not None
         else [batch_size, batch_size]
     )
     if dirs:
-        sources = data.get("sources")
         loader_cfg = LoaderConfig(
             chunk_size=model_cfg.chunk_size,
             image_size=(size, size),
             batch_size=counts[0],
-            sources=tuple(sources) if sources else None,
-            success_only=bool(data.get("success_only", True)),
-            draw_prompts=bool(data.get("draw_prompts", True)),
+            sources=tuple(data.sources) if data.sources else None,
+            success_only=data.success_only,
+            draw_prompts=data.draw_prompts,
             seed=seed,
-            scratch_dir=data.get("scratch_dir"),
-            max_waypoints=int(data.get("max_waypoints", 16)),
-            prompts=data.get("prompts", "ours"),  # peek: the loader packs PEEK labels and draws PEEK's images
+            scratch_dir=data.scratch_dir,
+            max_waypoints=data.max_waypoints,
+            prompts=data.prompts,  # peek: the loader packs PEEK labels and draws PEEK's images
         )
-        if data.get("nominal_share") is not None:
-            buffer, info, mix = _nominal_mix(dirs, loader_cfg, float(data["nominal_share"]))
+        if data.nominal_share is not None:
+            buffer, info, mix = _nominal_mix(dirs, loader_cfg, data.nominal_share)
             described.update(mix)
         else:
             buffer, info = build_replay_buffer(dirs, loader_cfg)
@@ -166,7 +164,7 @@ def build_vla_data(
             raise ValueError(f"checkpoint processor image size {base.image_size} != model.image_size {size}")
         processor = Processor(size, instructions, base.tokenizer, base.state_stats, base.action_stats)
     else:
-        n_stats = int(data.get("stats_batches", 16))
+        n_stats = data.stats_batches
         state_stats, action_stats = Processor.compute_stats(sampler.sample() for _ in range(n_stats))
         processor = Processor(
             size,
@@ -224,56 +222,60 @@ def _nominal_mix(dirs: list, cfg: Any, share: float):
     )
 
 
-def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, TrainConfig]:
-    """Validate a whole VLA run config without touching data or disk: sections, policy, data keys, the
-    train section's and (unless fine-tuning) the model section's keys and types. -> (policy, TrainConfig)."""
-    from topovla_ms.learners.factory import make_config, spec
+def check_run(run: Mapping[str, Any] | TrainRunConfig, where: str = "") -> TrainRunConfig:
+    """The typed run config of a VLA run, validated whole without touching data or disk: sections, policy,
+    the data, train and model sections' keys, types and checks (`learners.train.build_run`)."""
+    if not isinstance(run, TrainRunConfig):
+        run = build_run(run, VLADataConfig, default_policy="native_vla", where=where)
+    from topovla_ms.learners.factory import spec
 
-    check_run_sections(run, where)
-    policy = run.get("policy", "native_vla")
-    if spec(policy).kind != "vla":
-        raise ValueError(f"policy {policy!r} is not a VLA")
-    if policy != "native_vla":
-        raise ValueError(
-            f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
+    if spec(run.policy).kind != "vla":
+        raise ConfigError(f"policy {run.policy!r} is not a VLA")
+    if run.policy != "native_vla":
+        raise ConfigError(
+            f"policy {run.policy!r} is an adapter: build it from its local weights and pass it to "
             "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vla"
         )
-    data = run.get("data") or {}
-    check_data_section(data)
-    if not data.get("dirs") and not data.get("lerobot"):
-        raise ValueError("no training data: give --data dataset folders and/or --lerobot LeRobot folders")
-    train_cfg = TrainConfig.from_dict(run.get("train") or {})
-    make_config(policy, run.get("model") or {})
-    return policy, train_cfg
+    if not run.data.dirs and not run.data.lerobot:
+        raise ConfigError("no training data: give --data dataset folders and/or --lerobot LeRobot folders")
+    return run
 
 
 def train_vla(
-    run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None, overwrite: bool = False
+    run: Mapping[str, Any] | TrainRunConfig,
+    *,
+    resume: bool = False,
+    init_from: str | Path | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
-    """Train the VLA described by a run config (see `load_run_config`). An output folder that already
-    holds a run is refused unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
+    """Train the VLA described by a run config (`TrainRunConfig`, or its plain form from `load_run_config`).
+    An output folder that already holds a run is refused unless ``resume`` (continue it) or ``overwrite``
+    (replace it)."""
     from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
     from topovla_ms.learners.factory import make_config, make_model
 
-    policy, train_cfg = check_run(run)
+    run = check_run(run)
+    policy, train_cfg, data = run.policy, run.train, run.data
+    check_exists(data.dirs, "data.dirs", kind="dataset folder")
+    check_exists(data.lerobot, "data.lerobot", kind="LeRobot folder")
     claim_output_dir(train_cfg.output_dir, resume=resume, overwrite=overwrite)
     stats_from = None
     if init_from is not None:
         init_ckpt = resolve_checkpoint(init_from)
-        model_dict = {k: v for k, v in read_config(init_ckpt).items() if k != "type"}  # the checkpoint's architecture
+        # the checkpoint's architecture
+        model_cfg = make_config(policy, {k: v for k, v in read_config(init_ckpt).items() if k != "type"})
         # data.stats: data -> statistics of this run's data (D_train holds actions far outside D_nominal's
         # spread: Algorithm 1's corrections rotate the gripper, 10-45 nominal std devs; BENCHMARKS "VLA learning")
-        stats_from = None if run["data"].get("stats") == "data" else init_ckpt
+        stats_from = None if data.stats == "data" else init_ckpt
     else:
-        model_dict = dict(run["model"])
+        model_cfg = run.model
         if resume:
             stats_from = find_resume_checkpoint(train_cfg.output_dir)
-    model_cfg = make_config(policy, model_dict)
     if train_cfg.batch_size % _world_size():
         raise ValueError(f"train.batch_size {train_cfg.batch_size} not divisible by {_world_size()} ranks")
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, described = build_vla_data(
-        model_cfg, run["data"], train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from
+        model_cfg, data, train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from
     )
     import torch
 
@@ -286,7 +288,7 @@ def train_vla(
         processor=processor,
         resume=resume,
         init_from=init_from,
-        extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described},
+        extra_config={"policy": policy, "data": to_dict(data), "dataset": described},
     )
 
 
@@ -303,7 +305,7 @@ def apply_cli(run: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = apply_cli(load_run_config(args.config, args.set), args)
+    cfg = check_run(apply_cli(load_run_config(args.config, args.set), args), where=str(args.config))
     res = train_vla(cfg, resume=args.resume, init_from=args.init_from, overwrite=args.overwrite)
     if res.checkpoint is not None:
         print(f"trained to step {res.step}, last loss {res.last_loss:.4f}; checkpoint: {res.checkpoint}")

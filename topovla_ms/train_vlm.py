@@ -16,15 +16,17 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
+from topovla_ms.config import ConfigError, build, check_exists, to_dict
 from topovla_ms.learners.train import (
-    TrainConfig,
     TrainResult,
-    check_run_sections,
+    TrainRunConfig,
+    build_run,
     claim_output_dir,
     find_resume_checkpoint,
     load_run_config,
@@ -49,74 +51,76 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
 
 
-DATA_KEYS = {
-    "dirs",
-    "val_dirs",
-    "val_samples",
-    "sources",
-    "success_only",
-    "real_labels",
-    "scratch_dir",
-    "targets",
-    "balance",
-    "hv_frames",
-}
-HV_FRAME_KEYS = {"dirs", "share"}
-REAL_LABEL_KEYS = {"folder", "labels", "share", "instruction", "h_star"}
+@dataclass
+class HvFramesConfig:
+    """``data.hv_frames``: h^v-only rows from simulator-labelled folders (e.g. sampled configurations)."""
+
+    dirs: list[str]
+    share: float = 0.25  # of every batch
+
+    def __post_init__(self) -> None:
+        if not self.dirs:
+            raise ValueError("dirs: give at least one folder")
+        if not 0.0 < self.share < 1.0:
+            raise ValueError(f"share must lie in (0, 1), got {self.share}")
 
 
-def check_data_section(data: Mapping[str, Any]) -> None:
-    """Unknown keys are errors, so a typo (or an unsupported mode) never silently trains something else."""
-    unknown = set(data) - DATA_KEYS
-    if unknown:
-        raise ValueError(f"unknown data keys {sorted(unknown)}; known: {sorted(DATA_KEYS)}")
-    targets = data.get("targets", "waypoints")
-    if targets not in ("waypoints", "peek"):
-        raise ValueError(
-            f"data.targets must be 'waypoints' (h^v + our waypoints) or 'peek' (PEEK paths + "
-            f"masking points), got {targets!r}"
+@dataclass
+class RealLabelsConfig:
+    """``data.real_labels``: human-labelled h^v images (real-world adaptation), mixed into every batch."""
+
+    folder: str  # the images
+    labels: str  # CSV/JSONL: image,hv[,instruction][,h_star]
+    share: float = 0.05  # of every batch (paper: ~5 %)
+    instruction: str | None = None  # for rows without one
+    h_star: int | None = None  # for rows without one
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.share < 1.0:
+            raise ValueError(f"share must lie in (0, 1), got {self.share}")
+
+
+@dataclass
+class VLMDataConfig:
+    """The ``data`` section of a VLM run (`train_vlm`)."""
+
+    dirs: list[str] = field(default_factory=list)  # dataset folders (--data)
+    val_dirs: list[str] = field(default_factory=list)  # held-out folders for the eval hook (--val)
+    val_samples: int = 256  # frames of the validation batch
+    sources: list[str] | None = None  # episode sources kept; None: all
+    success_only: bool = True
+    real_labels: RealLabelsConfig | None = None
+    scratch_dir: str | None = None
+    targets: Literal["waypoints", "peek"] = "waypoints"  # h^v + our waypoints, or PEEK paths + masking points
+    balance: Literal["hv"] | None = None  # None: uniform frames; hv: every h^v class equally often
+    hv_frames: HvFramesConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.targets == "peek" and (self.real_labels or self.val_dirs):
+            raise ValueError("real_labels and val_dirs apply to the h^v/waypoint VLM, not to PEEK targets")
+        if self.targets == "peek" and self.hv_frames:
+            raise ValueError("hv_frames trains the h^v call; it does not apply to PEEK targets")
+        extra = (self.real_labels.share if self.real_labels else 0.0) + (
+            self.hv_frames.share if self.hv_frames else 0.0
         )
-    if targets == "peek" and (data.get("real_labels") or data.get("val_dirs")):
-        raise ValueError("data.real_labels and data.val_dirs apply to the h^v/waypoint VLM, not to PEEK targets")
-    if data.get("balance") not in (None, "hv"):
-        raise ValueError(
-            f"data.balance must be null (uniform frames) or 'hv' (every h^v class equally often), "
-            f"got {data.get('balance')!r}"
-        )
-    extra_share = 0.0
-    hv_frames = data.get("hv_frames")
-    if hv_frames:
-        if targets == "peek":
-            raise ValueError("data.hv_frames trains the h^v call; it does not apply to PEEK targets")
-        if set(hv_frames) - HV_FRAME_KEYS or not hv_frames.get("dirs"):
-            raise ValueError(f"data.hv_frames needs dirs (optional share); got {sorted(hv_frames)}")
-        if not 0.0 < float(hv_frames.get("share", 0.25)) < 1.0:
-            raise ValueError(f"data.hv_frames.share must lie in (0, 1), got {hv_frames.get('share')}")
-        extra_share += float(hv_frames.get("share", 0.25))
-    real = data.get("real_labels")
-    if real:
-        extra_share += float(real.get("share", 0.05))
-    if extra_share >= 1.0:
-        raise ValueError(f"data.real_labels.share + data.hv_frames.share must stay below 1, got {extra_share}")
-    if real:
-        bad = set(real) - REAL_LABEL_KEYS
-        if bad or not {"folder", "labels"} <= set(real):
-            raise ValueError(
-                f"data.real_labels needs folder and labels (optional share, instruction, h_star); got {sorted(real)}"
-            )
-        if not 0.0 < float(real.get("share", 0.05)) < 1.0:
-            raise ValueError(f"data.real_labels.share must lie in (0, 1), got {real.get('share')}")
+        if extra >= 1.0:
+            raise ValueError(f"real_labels.share + hv_frames.share must stay below 1, got {extra}")
+
+
+def check_data_section(data: Mapping[str, Any]) -> VLMDataConfig:
+    """The typed data section (unknown keys, wrong types and bad modes are one ConfigError naming them)."""
+    return build(VLMDataConfig, data, "data")
 
 
 def _buffer(
-    dirs, size: int, batch_size: int, data: Mapping[str, Any], seed: int, model_cfg: Any, balance: str | None = None
+    dirs, size: int, batch_size: int, data: VLMDataConfig, seed: int, model_cfg: Any, balance: str | None = None
 ):
     """Unprompted frames (the VLM sees the raw observation); PEEK targets add the loader's packed PEEK labels.
     ``balance="hv"`` draws every h^v class equally often (validation buffers stay uniform)."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
 
-    sources = data.get("sources")
-    peek = data.get("targets", "waypoints") == "peek"
+    sources = data.sources
+    peek = data.targets == "peek"
     extra = (
         dict(
             prompts="peek",
@@ -135,9 +139,9 @@ def _buffer(
             batch_size=batch_size,
             draw_prompts=False,
             sources=tuple(sources) if sources else None,
-            success_only=bool(data.get("success_only", True)),
+            success_only=data.success_only,
             seed=seed,
-            scratch_dir=data.get("scratch_dir"),
+            scratch_dir=data.scratch_dir,
             max_waypoints=model_cfg.max_waypoints,
             balance_key=balance,
             **extra,
@@ -174,22 +178,25 @@ def vlm_metrics(model, processor, batch, image_hw: tuple[int, int]) -> dict[str,
 def build_vlm_data(
     model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int, processor_from: Path | None = None
 ):
-    """-> (sampler, processor, eval_fn or None, dataset description)."""
+    """-> (sampler, processor, eval_fn or None, dataset description). ``data``: a `VLMDataConfig` (or its
+    plain mapping)."""
     from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, load_hv_frames, load_hv_labels
     from topovla_ms.learners.text import HashTokenizer
     from topovla_ms.learners.vla.processor import Processor
 
+    if not isinstance(data, VLMDataConfig):
+        data = check_data_section(data)
     size = int(model_cfg.image_size)
-    dirs = list(data.get("dirs") or [])
+    dirs = list(data.dirs)
     if not dirs:
         raise ValueError("no training data: give --data dataset folders")
-    real, hv_frames = data.get("real_labels"), data.get("hv_frames")
-    share = float(real.get("share", 0.05)) if real else 0.0
-    hv_share = float(hv_frames.get("share", 0.25)) if hv_frames else 0.0
+    real, hv_frames = data.real_labels, data.hv_frames
+    share = real.share if real else 0.0
+    hv_share = hv_frames.share if hv_frames else 0.0
     shares = [1 - share - hv_share, share, hv_share]
     counts = MixedSampler.split(batch_size, shares)
-    buffer, info = _buffer(dirs, size, counts[0], data, seed, model_cfg, balance=data.get("balance"))
-    if data.get("targets", "waypoints") == "peek":
+    buffer, info = _buffer(dirs, size, counts[0], data, seed, model_cfg, balance=data.balance)
+    if data.targets == "peek":
         from topovla_ms.learners.sources import PEEK_KEYS
 
         missing = [k for k in PEEK_KEYS if k not in buffer.sample().keys()]
@@ -200,26 +207,26 @@ def build_vlm_data(
             )
     instructions = list(info.instructions)
     described: dict[str, Any] = {"episodes": info.num_episodes, "frames": info.num_frames}
-    if data.get("balance"):
+    if data.balance:
         counts_by_class = buffer.sampler.class_counts(buffer.storage)
-        described["balanced_over"] = {data["balance"]: {str(k): v for k, v in counts_by_class.items()}}
+        described["balanced_over"] = {data.balance: {str(k): v for k, v in counts_by_class.items()}}
     sampler: Any = buffer
     sources: list[Any] = [buffer, None, None]
     if real:
         extra = load_hv_labels(
-            real["folder"],
-            real["labels"],
+            real.folder,
+            real.labels,
             image_size=size,
             instructions=instructions,
             hv_values=model_cfg.hv_values,
-            default_instruction=real.get("instruction"),
-            default_h_star=real.get("h_star"),
+            default_instruction=real.instruction,
+            default_h_star=real.h_star,
         )
         sources[1] = TensorDictSampler(extra, counts[1], seed)
         described.update(real_examples=int(extra.batch_size[0]), real_share=share)
     if hv_frames:
         frames = load_hv_frames(
-            hv_frames["dirs"], image_size=size, instructions=instructions, hv_values=model_cfg.hv_values
+            hv_frames.dirs, image_size=size, instructions=instructions, hv_values=model_cfg.hv_values
         )
         sources[2] = TensorDictSampler(frames, counts[2], seed + 2)
         hv_counts = torch.unique(frames["hv"], return_counts=True)
@@ -237,9 +244,9 @@ def build_vlm_data(
         processor = Processor(size, instructions, base.tokenizer)
     else:
         processor = Processor(size, instructions, HashTokenizer(model_cfg.text_vocab_size, model_cfg.text_max_len))
-    val_dirs = list(data.get("val_dirs") or [])
+    val_dirs = list(data.val_dirs)
     if val_dirs:
-        val_buffer, val_info = _buffer(val_dirs, size, int(data.get("val_samples", 256)), data, seed + 1, model_cfg)
+        val_buffer, val_info = _buffer(val_dirs, size, data.val_samples, data, seed + 1, model_cfg)
         val_batch = val_buffer.sample()
         # the validation buffer numbers its instructions itself: map them into the training table
         remap = torch.tensor([_index_of(instructions, t) for t in val_info.instructions])
@@ -258,48 +265,58 @@ def _index_of(items: list[str], item: str) -> int:
     return items.index(item)
 
 
-def check_run(run: Mapping[str, Any], where: str = "run config") -> tuple[str, dict, TrainConfig]:
-    """Validate a whole VLM run config without touching data or disk. -> (policy, run, TrainConfig), with
-    the run's data section completed for the PEEK VLM."""
-    from topovla_ms.learners.factory import make_config, spec
+def check_run(run: Mapping[str, Any] | TrainRunConfig, where: str = "") -> TrainRunConfig:
+    """The typed run config of a VLM run, validated whole without touching data or disk; the PEEK VLM's
+    data section is completed (``targets: peek``) and ``native_vlm`` with PEEK targets is the PEEK VLM."""
+    if not isinstance(run, TrainRunConfig):
+        run = dict(run)
+        policy = run.get("policy", "native_vlm")
+        data = run.get("data") or {}
+        targets = data.get("targets") if isinstance(data, Mapping) else None
+        if policy == "native_peek_vlm" and targets is None:  # the PEEK VLM trains on PEEK targets
+            run["data"] = {**data, "targets": "peek"}
+        elif policy == "native_peek_vlm" and targets != "peek":
+            raise ConfigError(
+                f"policy native_peek_vlm predicts PEEK paths and masks; data.targets={targets!r} does not fit"
+            )
+        elif policy == "native_vlm" and targets == "peek":  # the PEEK baseline's VLM on the same architecture
+            run["policy"] = "native_peek_vlm"
+        run = build_run(run, VLMDataConfig, default_policy="native_vlm", where=where)
+    from topovla_ms.learners.factory import spec
 
-    check_run_sections(run, where)
-    run = {
-        **run,
-        "data": dict(run.get("data") or {}),
-        "model": dict(run.get("model") or {}),
-        "train": dict(run.get("train") or {}),
-    }
-    policy = run.get("policy", "native_vlm")
-    targets = run["data"].get("targets")
-    if policy == "native_peek_vlm" and targets is None:  # the PEEK VLM trains on PEEK targets
-        run = {**run, "data": {**run["data"], "targets": "peek"}}
-    elif policy == "native_peek_vlm" and targets != "peek":
-        raise ValueError(f"policy native_peek_vlm predicts PEEK paths and masks; data.targets={targets!r} does not fit")
-    elif policy == "native_vlm" and targets == "peek":  # the PEEK baseline's VLM on the same native architecture
-        policy = "native_peek_vlm"
-    if spec(policy).kind != "vlm":
-        raise ValueError(f"policy {policy!r} is not a VLM")
-    if policy not in ("native_vlm", "native_peek_vlm"):
-        raise ValueError(
-            f"policy {policy!r} is an adapter: build it from its local weights and pass it to "
+    if spec(run.policy).kind != "vlm":
+        raise ConfigError(f"policy {run.policy!r} is not a VLM")
+    if run.policy not in ("native_vlm", "native_peek_vlm"):
+        raise ConfigError(
+            f"policy {run.policy!r} is an adapter: build it from its local weights and pass it to "
             "topovla_ms.learners.train.train (docs/REAL_BACKBONES.md); this command trains native_vlm"
         )
-    check_data_section(run["data"])
-    train_cfg = TrainConfig.from_dict(run["train"])
-    make_config(policy, run["model"])
-    return policy, run, train_cfg
+    if not run.data.dirs:
+        raise ConfigError("no training data: give --data dataset folders")
+    return run
 
 
 def train_vlm(
-    run: Mapping[str, Any], *, resume: bool = False, init_from: str | Path | None = None, overwrite: bool = False
+    run: Mapping[str, Any] | TrainRunConfig,
+    *,
+    resume: bool = False,
+    init_from: str | Path | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
-    """Train the VLM described by a run config. An output folder that already holds a run is refused
-    unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
+    """Train the VLM described by a run config (`TrainRunConfig` or its plain form). An output folder that
+    already holds a run is refused unless ``resume`` (continue it) or ``overwrite`` (replace it)."""
     from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
     from topovla_ms.learners.factory import make_config, make_model
 
-    policy, run, train_cfg = check_run(run)
+    run = check_run(run)
+    policy, train_cfg, data = run.policy, run.train, run.data
+    for key, paths in (("data.dirs", data.dirs), ("data.val_dirs", data.val_dirs)):
+        check_exists(paths, key, kind="dataset folder")
+    if data.hv_frames:
+        check_exists(data.hv_frames.dirs, "data.hv_frames.dirs", kind="folder")
+    if data.real_labels:
+        check_exists(data.real_labels.folder, "data.real_labels.folder", kind="image folder")
+        check_exists(data.real_labels.labels, "data.real_labels.labels", kind="labels file")
     claim_output_dir(train_cfg.output_dir, resume=resume, overwrite=overwrite)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if train_cfg.batch_size % world:
@@ -307,15 +324,14 @@ def train_vlm(
     proc_from = None
     if init_from is not None:
         proc_from = resolve_checkpoint(init_from)
-        model_dict = {k: v for k, v in read_config(proc_from).items() if k != "type"}
+        model_cfg = make_config(policy, {k: v for k, v in read_config(proc_from).items() if k != "type"})
     else:
-        model_dict = dict(run["model"])
+        model_cfg = run.model
         if resume:
             proc_from = find_resume_checkpoint(train_cfg.output_dir)
-    model_cfg = make_config(policy, model_dict)
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, eval_fn, described = build_vlm_data(
-        model_cfg, run["data"], train_cfg.batch_size // world, train_cfg.seed + rank, proc_from
+        model_cfg, data, train_cfg.batch_size // world, train_cfg.seed + rank, proc_from
     )
     torch.manual_seed(train_cfg.seed)  # the initial weights are the seed's: two runs of one config agree
     model = make_model(policy, model_cfg)
@@ -327,7 +343,7 @@ def train_vlm(
         eval_fn=eval_fn,
         resume=resume,
         init_from=init_from,
-        extra_config={"policy": policy, "data": dict(run["data"]), "dataset": described},
+        extra_config={"policy": policy, "data": to_dict(data), "dataset": described},
     )
 
 
@@ -349,7 +365,8 @@ def run(args: argparse.Namespace) -> int:
         cfg["train"]["output_dir"] = args.output
     if args.steps is not None:
         cfg["train"]["steps"] = args.steps
-    res = train_vlm(cfg, resume=args.resume, init_from=args.init_from, overwrite=args.overwrite)
+    run = check_run(cfg, where=str(args.config))
+    res = train_vlm(run, resume=args.resume, init_from=args.init_from, overwrite=args.overwrite)
     if res.checkpoint is not None:
         print(f"trained to step {res.step}, last loss {res.last_loss:.4f}; checkpoint: {res.checkpoint}")
     return 0

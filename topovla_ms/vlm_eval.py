@@ -31,9 +31,9 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -43,24 +43,6 @@ HELDOUT_SEED = 500_000
 DATASET_KIND = "vlm_configurations"  # manifest config "kind" of a sample_configurations folder
 GRIPPER_DIMS = (6, 13)  # flattened [left(7), right(7)] action: gripper commands are never noised
 PANDA_OPEN_WIDTH = 0.08  # m, both finger joints at their 0.04 limit
-# keys of the pipeline's `eval_vlm` section: sample_configurations' settings + what to evaluate
-EVAL_VLM_KEYS = {
-    "task",
-    "configurations",
-    "seed",
-    "image_size",
-    "mismatch_prob",
-    "oracle_steps",
-    "action_noise",
-    "random_steps",
-    "random_scale",
-    "domain_randomization",
-    "env_kwargs",
-    "data",
-    "batch_size",
-    "split",
-    "sets",
-}
 # how each Table II set drives the env from a reset before the frame is taken (SampleConfig.mode)
 MODES = ("random", "subgoal", "near_switch", "policy")
 # the extra held-out sets of the `eval_vlm.sets` section: their sampler defaults (overridable per set)
@@ -75,6 +57,75 @@ SET_DEFAULTS: dict[str, dict[str, Any]] = {
     # inside / just outside the gate (Box Pickup)
     "near_post": {"mode": "near_switch", "near_steps": 4, "mismatch_prob": 1.0, "action_noise": 0.02},
 }
+
+
+@dataclass
+class ResetSetConfig:
+    """The sampler settings of one Table II set (`sample_configurations`' arguments, ``configurations`` = n).
+
+    Sections are checked against these fields with `config.check_fields`: only the keys given are passed on,
+    so a set's own defaults (`SET_DEFAULTS`) and then `sample_configurations`' (shown here) fill the rest,
+    and an absent ``mismatch_prob`` (the task's default) stays distinct from ``null`` (no mismatch option)."""
+
+    configurations: int = 100  # how many (configuration i resets with seed + i)
+    seed: int = HELDOUT_SEED  # absent: the set's own seed sub-block of the split (topovla_ms.splits)
+    image_size: int | tuple[int, int] = (224, 224)  # (H, W), or one side for a square
+    mismatch_prob: float | None = 0.5  # absent: 0.5 where the task has mismatched starts, else none
+    oracle_steps: int = 0
+    action_noise: float = 0.1
+    random_steps: int = 0
+    random_scale: float = 0.5
+    domain_randomization: bool = False
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class SetConfig(ResetSetConfig):
+    """One held-out Table II set (``eval_vlm.sets.<name>``): the sampler settings and how the state is reached."""
+
+    mode: Literal[MODES] = "random"
+    max_steps: int = 200
+    near_steps: int = 4
+
+
+@dataclass
+class EvalVLMConfig(ResetSetConfig):
+    """`topovla eval-vlm --config` and the pipeline's ``eval_vlm`` section: the reset set's sampler settings
+    at the top level, the held-out ``sets`` (name -> `SetConfig` keys, names in `SET_DEFAULTS`), extra
+    ``data`` folders, the ``split`` and the batch size."""
+
+    task: str | None = None  # sample configurations of this task (the pipeline's task); None: only `data`
+    split: Literal["val", "test"] = "val"
+    data: list[str] = field(default_factory=list)  # dataset folders also evaluated (e.g. held-out episodes)
+    batch_size: int = 32
+    sets: dict[str, dict[str, Any] | None] = field(default_factory=dict)
+
+
+@dataclass
+class HvConfigurationsConfig(ResetSetConfig):
+    """The pipeline's ``train_vlm.hv_configurations``: h^v-only training rows from this many random
+    simulator-labelled configurations (checked with `config.check_fields`, as `ResetSetConfig`)."""
+
+    task: str = "box_pickup"  # the pipeline's task
+    configurations: int = 200
+    seed: int = 300_000  # the hv_configurations seed block (topovla_ms.splits); pipeline seed k adds 10,000 k
+    share: float = 0.25  # of every VLM batch (`train_vlm.HvFramesConfig.share`)
+
+
+_RESET_KEYS = {f.name for f in fields(ResetSetConfig)}  # the reset set's keys at the section's top level
+
+
+def check_eval_vlm_section(section: Mapping[str, Any], *, has_policy: bool = True) -> dict[str, Any]:
+    """An ``eval_vlm`` section checked whole (keys and types against `EvalVLMConfig`, every set against
+    `SetConfig` via `set_plan`), before any sampling; -> the section with its values typed."""
+    from topovla_ms.config import check_fields
+
+    s = check_fields(EvalVLMConfig, section)
+    if s.get("task") is None:
+        raise ValueError("task: the eval_vlm section needs a task")
+    reset = {k: v for k, v in s.items() if k in _RESET_KEYS}
+    set_plan(s["task"], reset, s.get("sets"), has_policy=has_policy)
+    return s
 
 
 # ------------------------------------------------------------------------------------------ sampling
@@ -734,22 +785,6 @@ def _nan_to_none(x: Any) -> Any:
 
 # ------------------------------------------------------------------------------------------ Table II sets
 
-SAMPLER_KEYS = {
-    "configurations",
-    "seed",
-    "image_size",
-    "mismatch_prob",
-    "oracle_steps",
-    "action_noise",
-    "random_steps",
-    "random_scale",
-    "domain_randomization",
-    "env_kwargs",
-    "mode",
-    "max_steps",
-    "near_steps",
-}
-
 
 def recipe_label(vlm_dir: str | Path) -> str:
     """How the VLM was trained, read from its pipeline stage folder: the paper's recipe (D_train only) or
@@ -861,15 +896,15 @@ def set_plan(
 ) -> dict[str, dict[str, Any]]:
     """The sets `run_sets` samples, with their defaults filled in; unknown sets / keys are errors here,
     before any sampling (and in the preset tests, before any run)."""
+    from topovla_ms.config import check_fields
+
     plan: dict[str, dict[str, Any]] = {"reset": dict(reset or {})}
     for name, over in (sets or {}).items():
         if name not in SET_DEFAULTS:
-            raise ValueError(f"unknown Table II set {name!r}; known: {['reset', *SET_DEFAULTS]}")
+            raise ValueError(f"sets: unknown Table II set {name!r}; known: {['reset', *SET_DEFAULTS]}")
         plan[name] = {**SET_DEFAULTS[name], **dict(over or {})}
-    for name, cfg in plan.items():
-        unknown = set(cfg) - SAMPLER_KEYS
-        if unknown:
-            raise ValueError(f"eval_vlm set {name!r}: unknown keys {sorted(unknown)}; known: {sorted(SAMPLER_KEYS)}")
+    for name, cfg in plan.items():  # keys and types: SetConfig's fields
+        plan[name] = cfg = check_fields(SetConfig, cfg, "reset set" if name == "reset" else f"sets.{name}")
         if name == "near_post" and not task_has_mismatched_starts(task):
             raise ValueError(f"the near_post set needs mismatched starts (Box Pickup); {task!r} has none")
         if cfg.get("mode") == "policy" and not has_policy:
@@ -914,10 +949,7 @@ def run_eval_vlm_section(
 ) -> dict:
     """The pipeline's `eval_vlm` stage: `split`, the reset set's sampler settings at the top level (as
     before), `sets` (the held-out sets), `data`, `batch_size`."""
-    s = dict(section)
-    unknown = set(s) - EVAL_VLM_KEYS
-    if unknown or "task" not in s:
-        raise ValueError(f"eval_vlm: needs 'task'; unknown keys {sorted(unknown)}; known: {sorted(EVAL_VLM_KEYS)}")
+    s = check_eval_vlm_section(section, has_policy=policy is not None)
     task, split = s.pop("task"), str(s.pop("split", "val"))
     data, batch_size = [Path(d) for d in s.pop("data", [])], int(s.pop("batch_size", 32))
     sets = s.pop("sets", None) or {}
@@ -949,14 +981,26 @@ def run_eval_vlm_section(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    # flags left unset keep the --config file's value, else EvalVLMConfig's default (shown)
+    p.add_argument("--config", help="YAML with EvalVLMConfig fields (the pipeline's eval_vlm section)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any EvalVLMConfig field, e.g. --set sets.oracle.configurations=50",
+    )
     p.add_argument("--vlm", required=True, help="VLM checkpoint (or run folder)")
-    p.add_argument("--data", nargs="+", default=[], help="dataset folders to evaluate on (e.g. held-out augmentation)")
+    p.add_argument(
+        "--data", nargs="+", default=None, help="dataset folders to evaluate on (e.g. held-out augmentation)"
+    )
     p.add_argument("--task", help="also sample --configurations unseen configurations of this task")
-    p.add_argument("--configurations", type=int, default=100, help="how many (default: %(default)s, as the paper)")
+    p.add_argument("--configurations", type=int, default=None, help="how many (default: 100, as the paper)")
     p.add_argument(
         "--split",
         choices=("val", "test"),
-        default="val",
+        default=None,
         help="seed block (topovla_ms.splits): val while tuning, test for reported runs (default: val)",
     )
     p.add_argument(
@@ -968,20 +1012,64 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--policy", help="pi_base checkpoint (for the rollout set)")
     p.add_argument("--seed", type=int, default=None, help="first seed of the reset set (default: the split's)")
-    p.add_argument("--image-size", type=int, nargs=2, default=(224, 224), metavar=("H", "W"))
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="default: 224 224")
     p.add_argument(
         "--mismatch-prob",
         type=float,
         default=None,
         help="share of mismatched starts (default: 0.5 where the task has them, else none)",
     )
-    p.add_argument("--oracle-steps", type=int, default=0, help="up to this many noised oracle steps per configuration")
-    p.add_argument("--action-noise", type=float, default=0.1, help="std of the noise on oracle arm commands")
-    p.add_argument("--random-steps", type=int, default=0, help="up to this many random steps per configuration")
-    p.add_argument("--random-scale", type=float, default=0.5, help="random arm commands are U(-scale, scale)")
-    p.add_argument("--domain-randomization", action="store_true", help="randomize the visuals of the configurations")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--oracle-steps", type=int, default=None, help="up to this many noised oracle steps (default: 0)")
+    p.add_argument("--action-noise", type=float, default=None, help="std of the noise on oracle arm commands (0.1)")
+    p.add_argument("--random-steps", type=int, default=None, help="up to this many random steps (default: 0)")
+    p.add_argument("--random-scale", type=float, default=None, help="random arm commands are U(-scale, scale) (0.5)")
+    p.add_argument(
+        "--domain-randomization", action="store_true", default=None, help="randomize the visuals of the configurations"
+    )
+    p.add_argument("--batch-size", type=int, default=None, help="default: 32")
     p.add_argument("--out", required=True, help="output folder (configurations are cached in OUT/configs/TASK)")
+
+
+def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given, checked against
+    `EvalVLMConfig` (keys and types; only the keys given are kept, see `ResetSetConfig`)."""
+    from topovla_ms.config import ConfigError, apply_overrides, check_fields, read_yaml
+
+    cfg = read_yaml(args.config) if args.config else {}
+    cfg = apply_overrides(cfg, list(args.overrides))
+    flags = {
+        "task": args.task,
+        "configurations": args.configurations,
+        "split": args.split,
+        "seed": args.seed,
+        "image_size": list(args.image_size) if args.image_size else None,
+        "mismatch_prob": args.mismatch_prob,
+        "oracle_steps": args.oracle_steps,
+        "action_noise": args.action_noise,
+        "random_steps": args.random_steps,
+        "random_scale": args.random_scale,
+        "domain_randomization": args.domain_randomization,
+        "batch_size": args.batch_size,
+        "data": list(args.data) if args.data else None,
+    }
+    cfg.update({k: v for k, v in flags.items() if v is not None})
+    try:
+        cfg = check_fields(EvalVLMConfig, cfg)
+        if args.sets:  # named on the command line: as many configurations each, at the reset set's image size
+            sets = dict(cfg.get("sets") or {})
+            for name in args.sets:
+                sets.setdefault(
+                    name,
+                    {"configurations": cfg.get("configurations", 100), "image_size": cfg.get("image_size", (224, 224))},
+                )
+            cfg["sets"] = sets
+        if cfg.get("sets"):
+            if cfg.get("task") is None:
+                raise ConfigError("sets: the Table II sets need a task (--task)")
+            check_eval_vlm_section(cfg, has_policy=args.policy is not None)
+    except ValueError as e:
+        raise ConfigError(f"{args.config}: {e}" if args.config else str(e)) from None
+    return cfg
 
 
 def task_has_mismatched_starts(task: str) -> bool:
@@ -997,68 +1085,47 @@ def default_mismatch_prob(task: str) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from topovla_ms.config import check_exists
     from topovla_ms.learners.checkpoint import resolve_checkpoint
 
+    cfg = config_from_args(args)
+    check_exists(cfg.get("data", []), "data", kind="dataset folder")
     resolve_checkpoint(args.vlm)  # a bad checkpoint is an error before minutes of sampling, not after
     from topovla_ms import splits
 
-    dirs = list(args.data)
-    if args.task and args.sets:
-        reset = {
-            "configurations": args.configurations,
-            "image_size": tuple(args.image_size),
-            "oracle_steps": args.oracle_steps,
-            "action_noise": args.action_noise,
-            "random_steps": args.random_steps,
-            "random_scale": args.random_scale,
-            "domain_randomization": args.domain_randomization,
-        }
-        for k, v in (("seed", args.seed), ("mismatch_prob", args.mismatch_prob)):
-            if v is not None:
-                reset[k] = v
-        sets = {
-            name: {"configurations": args.configurations, "image_size": tuple(args.image_size)} for name in args.sets
-        }
+    dirs = list(cfg.get("data", []))
+    task, split = cfg.get("task"), cfg.get("split", "val")
+    batch_size = cfg.get("batch_size", 32)
+    reset = {k: v for k, v in cfg.items() if k in _RESET_KEYS}
+    if task and cfg.get("sets"):
         table = run_sets(
             args.vlm,
-            args.task,
+            task,
             args.out,
-            split=args.split,
+            split=split,
             reset=reset,
-            sets=sets,
+            sets=cfg["sets"],
             data=dirs,
-            batch_size=args.batch_size,
+            batch_size=batch_size,
             policy=args.policy,
             progress=True,
         )
         print(sets_markdown(table), end="")
         print(f"written to {args.out}/table2.json, table2.md (and one folder per set)")
         return 0
-    if args.task:
-        mp = args.mismatch_prob if args.mismatch_prob is not None else default_mismatch_prob(args.task)
-        seed = args.seed if args.seed is not None else splits.first_seed("eval_vlm", args.split)
-        splits.check_seeds("eval_vlm", args.split, seed, args.configurations)
-        dirs.append(
-            sample_configurations(
-                args.task,
-                args.configurations,
-                seed,
-                tuple(args.image_size),
-                mp,
-                out=Path(args.out) / "configs" / args.task,
-                oracle_steps=args.oracle_steps,
-                action_noise=args.action_noise,
-                random_steps=args.random_steps,
-                random_scale=args.random_scale,
-                domain_randomization=args.domain_randomization,
-                progress=True,
-            )
-        )
+    if task:
+        n = reset.pop("configurations", 100)
+        if reset.get("mismatch_prob", "absent") == "absent":
+            reset["mismatch_prob"] = default_mismatch_prob(task)
+        seed = reset.pop("seed", None)
+        seed = seed if seed is not None else splits.first_seed("eval_vlm", split)
+        splits.check_seeds("eval_vlm", split, seed, n)
+        dirs.append(sample_configurations(task, n, seed, out=Path(args.out) / "configs" / task, progress=True, **reset))
     if not dirs:
         raise ValueError("nothing to evaluate: give --data folders and/or --task")
-    res = evaluate_vlm(args.vlm, dirs, batch_size=args.batch_size)
-    if args.task:
-        res["split"] = splits.describe("eval_vlm", args.split, seed, args.configurations)
+    res = evaluate_vlm(args.vlm, dirs, batch_size=batch_size)
+    if task:
+        res["split"] = splits.describe("eval_vlm", split, seed, n)
     write_outputs(res, args.out)
     print(markdown_table(res), end="")
     print(f"written to {args.out}/vlm_eval.json, vlm_eval.md, confusion.png")

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 from topovla_ms.learners.layers import check_encoder_geometry
@@ -58,16 +57,3 @@ class NativeVLAConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         check_encoder_geometry(self.image_size, self.stem_stride, self.encoder_channels)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["encoder_channels"] = list(self.encoder_channels)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> NativeVLAConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown NativeVLAConfig keys: {sorted(unknown)}")
-        return cls(**dict(d))

@@ -26,7 +26,6 @@ What the adapter adds on top of ``lerobot.policies.pi0`` / ``pi05``:
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import importlib
 import importlib.util
 import json
@@ -39,6 +38,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from topovla_ms.config import build, to_dict
 from topovla_ms.policies import PolicyObservation
 
 TYPE = "lerobot_pi"
@@ -125,19 +125,6 @@ class LeRobotPiConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.state_dim > 32 or self.action_dim > 32:
             raise ValueError("pi0/pi0.5 pad state and action to 32 dims: state_dim and action_dim must be <= 32")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["instructions"] = list(self.instructions)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> LeRobotPiConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown LeRobotPiConfig keys {unknown}")
-        return cls(**dict(d))
 
 
 # ---------------------------------------------------------------------------------------------- statistics
@@ -499,7 +486,7 @@ class LeRobotPiPolicy(nn.Module):
         path.mkdir(parents=True, exist_ok=True)
         for stale in (ADAPTER_DIR, POLICY_DIR, TOKENIZER_DIR):
             shutil.rmtree(path / stale, ignore_errors=True)
-        cfg = self.config.to_dict()
+        cfg = to_dict(self.config)
         if adapter_only and self.config.lora:
             self.policy.model.save_pretrained(str(path / ADAPTER_DIR))
         else:
@@ -538,10 +525,10 @@ class LeRobotPiPolicy(nn.Module):
         if (ckpt / ADAPTER_DIR).is_dir():
             if pretrained_path is not None:
                 d["pretrained_path"] = str(pretrained_path)
-            return cls(LeRobotPiConfig.from_dict(d), stats, device, adapter_dir=ckpt / ADAPTER_DIR)
+            return cls(build(LeRobotPiConfig, d), stats, device, adapter_dir=ckpt / ADAPTER_DIR)
         if (ckpt / POLICY_DIR).is_dir():
             d["pretrained_path"] = str(ckpt / POLICY_DIR)
-            return cls(LeRobotPiConfig.from_dict(d), stats, device)
+            return cls(build(LeRobotPiConfig, d), stats, device)
         raise FileNotFoundError(f"checkpoint {ckpt} holds neither {ADAPTER_DIR}/ nor {POLICY_DIR}/")
 
     def load_pretrained_weights(self, path: str | Path) -> None:

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 from topovla_ms.learners.layers import check_encoder_geometry
@@ -43,19 +42,6 @@ class NativeVLMConfig:
         if self.max_waypoints < 1:
             raise ValueError(f"max_waypoints must be >= 1, got {self.max_waypoints}")
         check_encoder_geometry(self.image_size, self.stem_stride, self.encoder_channels)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["encoder_channels"] = list(self.encoder_channels)
-        d["hv_values"] = list(self.hv_values)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> NativeVLMConfig:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown NativeVLMConfig keys: {sorted(unknown)}")
-        return cls(**dict(d))
 
 
 @dataclass

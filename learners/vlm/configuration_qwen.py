@@ -3,10 +3,7 @@ default, the paper's value where it gives one."""
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 CALLS = ("hv", "waypoints")  # the two supervised example types / deployment calls f_hv and f_way
 LM_PROJECTIONS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -64,15 +61,3 @@ class QwenVLMConfig:
             raise ValueError(f"lora_dropout must be in [0, 1), got {self.lora_dropout}")
         if self.dtype not in ("auto", "fp32", "fp16", "bf16"):
             raise ValueError(f"dtype must be auto, fp32, fp16 or bf16, got {self.dtype!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> QwenVLMConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown QwenVLMConfig keys {unknown}; known: {sorted(names)}")
-        return cls(**dict(d))

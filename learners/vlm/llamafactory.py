@@ -24,6 +24,8 @@ from typing import Any
 
 import yaml
 
+from topovla_ms.config import to_dict
+
 PAPER_LR = {"box_pickup": 5e-5, "cable_threading": 1e-4, "rope_pulling": 1e-4}
 
 
@@ -182,7 +184,7 @@ def import_llamafactory_adapter(
         lora_dropout=float(lora.get("lora_dropout", 0.0)),
         instructions=tuple(instructions),
     )
-    (out / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=1))
+    (out / CONFIG_FILE).write_text(json.dumps(to_dict(cfg), indent=1))
     return out
 
 

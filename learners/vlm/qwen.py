@@ -21,7 +21,7 @@ activation of the model).
 
 Checkpoint layout (``save_pretrained``), readable by ``learners.checkpoint.resolve_checkpoint``::
 
-    config.json    QwenVLMConfig.to_dict(), with "type": "qwen3_vl"
+    config.json    config.to_dict(QwenVLMConfig), with "type": "qwen3_vl"
     adapter/       peft LoRA weights + tokenizer + preprocessor_config.json      (save_pretrained(dir))
     model/         the merged model, a self-contained HF Qwen3-VL folder          (adapter_only=False)
 
@@ -45,6 +45,7 @@ import torch
 from torch import nn
 
 from topovla_ms import prompts
+from topovla_ms.config import build, to_dict
 from topovla_ms.learners import hf_compat
 from topovla_ms.learners.vlm.configuration_qwen import QwenVLMConfig
 
@@ -207,7 +208,7 @@ class QwenVLM(nn.Module):
         if saved is None:  # a plain HF model folder
             cfg = _replace(config or QwenVLMConfig(), overrides, model_path=str(path))
             return cls(cfg, device)
-        cfg = config or QwenVLMConfig.from_dict(saved)
+        cfg = config or build(QwenVLMConfig, saved)
         if (ckpt / ADAPTER_DIR).is_dir():
             base = Path(base_model_path) if base_model_path else Path(saved["model_path"])
             cfg = _replace(cfg, overrides, model_path=str(base))
@@ -235,7 +236,7 @@ class QwenVLM(nn.Module):
         self.tokenizer.save_pretrained(str(out))
         self.image_processor.save_pretrained(str(out))
         tmp = path / (CONFIG_FILE + ".tmp")
-        tmp.write_text(json.dumps(self.config.to_dict(), indent=1))
+        tmp.write_text(json.dumps(to_dict(self.config), indent=1))
         tmp.replace(path / CONFIG_FILE)
         return path
 
@@ -515,10 +516,10 @@ def _check_hf_folder(path: Path, what: str) -> None:
 
 
 def _replace(cfg: QwenVLMConfig, overrides: Mapping[str, Any], **fixed: Any) -> QwenVLMConfig:
-    d = cfg.to_dict()
+    d = to_dict(cfg)
     d.update(overrides)
     d.update(fixed)
-    return QwenVLMConfig.from_dict(d)
+    return build(QwenVLMConfig, d)
 
 
 def _attach_lora(model: nn.Module, cfg: QwenVLMConfig) -> nn.Module:
