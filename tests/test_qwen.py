@@ -201,7 +201,7 @@ def test_bad_inputs_are_clear_errors(tiny_dir, tmp_path):
     (corrupt / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="corrupt"):
         QwenVLM.from_pretrained(corrupt)
-    with pytest.raises(ValueError, match="unknown QwenVLMConfig"):
+    with pytest.raises(ValueError, match=r"QwenVLMConfig: unknown key\(s\) \['lora_rank'\]"):
         QwenVLM.from_pretrained(tiny_dir, lora_rank=8)
     with pytest.raises(ValueError, match="calls"):
         QwenVLMConfig(calls=("caption",))

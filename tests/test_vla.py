@@ -229,9 +229,9 @@ def test_unknown_or_unsupported_data_settings_are_errors(tmp_path):
 
     from topovla_ms.train_vla import train_vla
 
-    with pytest.raises(ValueError, match="unknown data keys"):
+    with pytest.raises(ValueError, match=r"data: unknown key\(s\) \['dirz'\]"):
         train_vla({"model": {}, "train": {}, "data": {"dirz": ["x"]}})
-    with pytest.raises(ValueError, match="data.prompts must be"):
+    with pytest.raises(ValueError, match="data.prompts: 'pek' is not one of"):
         train_vla({"model": {}, "train": {}, "data": {"dirs": ["x"], "prompts": "pek"}})
     with pytest.raises(ValueError, match="no training data"):
         train_vla({"model": {}, "train": {}, "data": {}})

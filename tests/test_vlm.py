@@ -288,15 +288,15 @@ def test_mixed_sampler_shares_pads_waypoints_and_fills_flags():
 def test_unknown_or_unsupported_data_settings_are_errors():
     from topovla_ms.train_vlm import train_vlm
 
-    with pytest.raises(ValueError, match="unknown data keys"):
+    with pytest.raises(ValueError, match=r"data: unknown key\(s\) \['dirz'\]"):
         train_vlm({"model": {}, "train": {}, "data": {"dirz": ["x"]}})
-    with pytest.raises(ValueError, match="data.targets must be"):
+    with pytest.raises(ValueError, match="data.targets: 'paths' is not one of"):
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "targets": "paths"}})
     with pytest.raises(ValueError, match="not to PEEK targets"):
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "targets": "peek", "val_dirs": ["y"]}})
-    with pytest.raises(ValueError, match="needs folder and labels"):
+    with pytest.raises(ValueError, match="data.real_labels: needs labels"):
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "real_labels": {"folder": "f"}}})
-    with pytest.raises(ValueError, match="data.balance must be"):
+    with pytest.raises(ValueError, match="data.balance: 'rgb' is not one of"):
         train_vlm({"model": {}, "train": {}, "data": {"dirs": ["x"], "balance": "rgb"}})
 
 

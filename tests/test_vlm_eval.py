@@ -344,5 +344,5 @@ def test_box_pickup_configurations_through_the_pipeline_stage(tmp_path):
     assert list(res["tasks"]) == ["box_pickup"]
     assert res["frames"] == 4 and res["hv"]["accuracy"] == 1.0 and res["waypoints"] is None
     assert set(res["hv"]["per_class"]) == {"0", "1"}
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \[.episodes.\]"):
         _stage_eval_vlm({**section, "episodes": 3}, {"train_vlm": tmp_path / "vlm"}, tmp_path / "stage")
