@@ -90,6 +90,10 @@ class AugmentConfig:
             raise ValueError("episodes >= 0, perturb_every >= 1, num_candidates >= 1 and torch_threads >= 1 required")
         if self.active_arm not in (None, 0, 1):
             raise ValueError(f"active_arm must be 0, 1 or None, got {self.active_arm}")
+        from topovla_ms.config import check_fields
+        from topovla_ms.planning.rrt import JTRRTConfig
+
+        check_fields(JTRRTConfig, self.rrt, "rrt")  # the planner's keys and types (kept as given: the data's key)
         if self.policy != "oracle" and not Path(self.policy).exists():
             raise FileNotFoundError(f"policy checkpoint {self.policy} not found (or use policy='oracle')")
 

@@ -5,9 +5,23 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    # flags left unset keep the --config file's value, else the export config's default
+    p.add_argument(
+        "--config",
+        help="YAML with the format's export config fields (LeRobotExportConfig / LlamaFactoryExportConfig)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any export config field, e.g. --set crf=23 (lerobot) or --set image_format=jpg",
+    )
     p.add_argument("--format", required=True, choices=("lerobot", "llamafactory"))
     p.add_argument("--data", required=True, nargs="+", type=Path, help="one or more dataset folders")
     p.add_argument("--out", required=True, type=Path, help="output folder (must be empty or absent)")
@@ -24,44 +38,52 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-prompts", action="store_true", help="LeRobot: do not draw prompts into the frames")
     p.add_argument(
         "--lerobot-version",
-        default="v3.0",
+        default=None,
         choices=("v3.0", "v2.1"),
-        help="LeRobot: v3.0 (current LeRobot) or v2.1 (openpi's pinned LeRobot)",
+        help="LeRobot: v3.0 (current LeRobot, default) or v2.1 (openpi's pinned LeRobot)",
     )
-    p.add_argument("--every", type=int, default=1, help="LLaMA-Factory: keep every n-th observation")
-    p.add_argument("--name", default="topovla", help="LLaMA-Factory: dataset name prefix")
+    p.add_argument("--every", type=int, default=None, help="LLaMA-Factory: keep every n-th observation (default 1)")
+    p.add_argument("--name", default=None, help="LLaMA-Factory: dataset name prefix (default topovla)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
 
-def run(args: argparse.Namespace) -> int:
-    sources = tuple(args.sources) if args.sources else None
-    if args.format == "lerobot":
-        from topovla_ms.data.export_lerobot import LeRobotExportConfig, export_lerobot
+def config_from_args(args: argparse.Namespace) -> Any:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given, as the format's export
+    config (`config.load_config`: unknown keys and wrong types are one line naming them)."""
+    from topovla_ms.config import load_config, to_dict
 
-        cfg = LeRobotExportConfig(
-            version=args.lerobot_version,
-            image_size=tuple(args.image_size) if args.image_size else (224, 224),
-            draw_prompts=not args.no_prompts,
-            success_only=not args.include_failed,
-            sources=sources,
-            overwrite=args.overwrite,
-        )
+    if args.format == "lerobot":
+        from topovla_ms.data.export_lerobot import LeRobotExportConfig as cls
+
+        flags = {"version": args.lerobot_version, "draw_prompts": False if args.no_prompts else None}
+    else:
+        from topovla_ms.data.export_llamafactory import LlamaFactoryExportConfig as cls
+
+        flags = {"name": args.name, "every": args.every}
+    flags.update(
+        image_size=list(args.image_size) if args.image_size else None,
+        success_only=False if args.include_failed else None,
+        sources=list(args.sources) if args.sources else None,
+        overwrite=True if args.overwrite else None,
+    )
+    cfg = load_config(cls, args.config, list(args.overrides))
+    given = {k: v for k, v in flags.items() if v is not None}
+    return load_config(cls, {**to_dict(cfg), **given}) if given else cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.format == "lerobot":
+        from topovla_ms.data.export_lerobot import export_lerobot
+
         info = export_lerobot(args.data, args.out, cfg)
         print(
             f"LeRobot {info['codebase_version']} dataset in {args.out}: {info['total_episodes']} episodes, "
             f"{info['total_frames']} frames, {info['total_tasks']} tasks"
         )
     else:
-        from topovla_ms.data.export_llamafactory import LlamaFactoryExportConfig, export_llamafactory
+        from topovla_ms.data.export_llamafactory import export_llamafactory
 
-        cfg = LlamaFactoryExportConfig(
-            name=args.name,
-            every=args.every,
-            image_size=tuple(args.image_size) if args.image_size else None,
-            success_only=not args.include_failed,
-            sources=sources,
-            overwrite=args.overwrite,
-        )
         counts = export_llamafactory(args.data, args.out, cfg)
         print(f"LLaMA-Factory sharegpt data in {args.out}: {json.dumps(counts)}")
     return 0
