@@ -266,9 +266,7 @@ def test_fine_tune_from_checkpoint_on_lerobot_dataset(base, tmp_path):
     assert res.step == 3 and all(torch.isfinite(torch.tensor(res.losses)))
     assert (res.checkpoint / "adapter").is_dir() and (res.checkpoint / "stats.json").is_file()
     again = lp.LeRobotPiPolicy(_cfg(base), stats)
-    res2 = train.train(
-        again, lp.lerobot_batches(ds, 4), train.TrainConfig(**{**to_dict(cfg), "steps": 4}), resume=True
-    )
+    res2 = train.train(again, lp.lerobot_batches(ds, 4), train.TrainConfig(**{**to_dict(cfg), "steps": 4}), resume=True)
     assert res2.step == 4 and len(res2.losses) == 1
     loaded = lp.LeRobotPiPolicy.from_pretrained(tmp_path / "run")
     assert loaded.act(_obs(_batch())).shape == (2, H, A)
