@@ -69,6 +69,7 @@ class NormStats:
             raise ValueError(f"last dim {x.shape[-1]} does not match the statistics' dim {self.dim}")
 
     def to_dict(self) -> dict[str, list[float]]:
+        """Tensors as lists (not a dataclass copy, so kept beside `from_dict`)."""
         return {"mean": self.mean.tolist(), "std": self.std.tolist()}
 
     @classmethod
@@ -203,6 +204,8 @@ class Processor:
 
     # ------------------------------------------------------------------------------------ save/load
     def to_dict(self) -> dict[str, Any]:
+        """``processor.json``: the tokenizer's settings and the statistics' tensors as lists; a processor is no
+        dataclass (it holds tensors and a tokenizer), so this pair does real work and stays."""
         return {
             "image_size": self.image_size,
             "instructions": self.instructions,
