@@ -48,7 +48,7 @@ def sample(task: str, n: int, split: str, image: int, detail: str, root: Path) -
 
 
 def frames(folder: Path) -> tuple[np.ndarray, list[int], list[str]]:
-    fr = [f for f in iter_frames(folder, include_last=False) if f.frame_index == 0 and f.hv_valid]
+    fr = [f for f in iter_frames(folder, success_only=False, include_last=False) if f.hv_valid]
     return np.stack([f.image for f in fr]), [f.hv for f in fr], [f.instruction for f in fr]
 
 
