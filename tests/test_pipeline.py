@@ -140,3 +140,22 @@ def test_every_shipped_pipeline_preset_resolves_into_valid_stage_configs(path):
     ev = dict(stages["evaluate"])
     ev.pop("methods")
     load_config(EvalConfig, ev)
+
+
+def test_timings_keep_each_stage_s_own_run_time_when_a_later_call_finds_it_cached(tmp_path):
+    """A resumed pipeline's timings.json reports what every stage cost when it ran, not 0 for the cached."""
+    import json as _json
+
+    from topovla_ms.pipeline import write_timings
+    from topovla_ms.stages import MARKER, StageOutcome
+
+    outcomes = []
+    for name, secs, skipped in (("collect", 240.0, True), ("evaluate", 972.5, False)):
+        d = tmp_path / name
+        d.mkdir()
+        (d / MARKER).write_text(_json.dumps({"stage": name, "status": "done", "seconds": secs}))
+        outcomes.append(StageOutcome(name, d, "k", skipped, 0.0 if skipped else secs))
+    t = write_timings(tmp_path, outcomes, 980.0)
+    assert t["collect"] == {"seconds": 240.0, "ran_in_this_call": False, "skipped": True}
+    assert t["evaluate"]["ran_in_this_call"] and t["total_stage_seconds"] == 1212.5 and t["total"] == 980.0
+    assert _json.loads((tmp_path / "timings.json").read_text()) == t

@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import yaml
 
-from topovla_ms.stages import Stage, StageOutcome, run_stages
+from topovla_ms.stages import Stage, StageOutcome, read_marker, run_stages
 
 DEFAULT_CONFIG = "configs/quickstart.yaml"
 STAGE_NAMES = (
@@ -507,13 +507,24 @@ def run_pipeline(
     for name in ("table2.json", "table2.md"):  # Table II per held-out set (`topovla tables` reads table2.json)
         if (root / "eval_vlm" / name).is_file():
             shutil.copy(root / "eval_vlm" / name, root / name)
-    (root / "timings.json").write_text(
-        json.dumps(
-            {o.name: {"seconds": o.seconds, "skipped": o.skipped} for o in outcomes} | {"total": time.time() - t0},
-            indent=2,
-        )
-    )
+    write_timings(root, outcomes, time.time() - t0)
     return outcomes
+
+
+def write_timings(root: Path, outcomes: list[StageOutcome], call_seconds: float) -> dict:
+    """``timings.json``: each stage's own run time from its marker (also for a stage this call found
+    cached, so a resumed run still reports what every stage cost), whether this call ran it, and the sums."""
+    stages = {}
+    for o in outcomes:
+        marker = read_marker(o.path) or {}
+        stages[o.name] = {
+            "seconds": float(marker.get("seconds", o.seconds)),
+            "ran_in_this_call": not o.skipped,
+            "skipped": o.skipped,
+        }
+    out = stages | {"total_stage_seconds": sum(v["seconds"] for v in stages.values()), "total": call_seconds}
+    (root / "timings.json").write_text(json.dumps(out, indent=2))
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
