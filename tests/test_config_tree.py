@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from topovla_ms.cli import main
+from topovla_ms.cli import COMMANDS, main
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -38,6 +38,13 @@ def _dataset(root: Path) -> Path:
     return root
 
 
+def _out(command: str, tmp_path: Path) -> list:
+    """`command`'s output flag (train-* say --output; hv-demo only prints)."""
+    if command == "hv-demo":
+        return []
+    return ["--output" if command.startswith("train") else "--out", tmp_path / "out"]
+
+
 # command -> (extra argv, a bad --config YAML, what the line must name)
 BAD_CONFIGS = {
     "collect": ([], {"episodez": 3}, "episodez"),
@@ -48,6 +55,13 @@ BAD_CONFIGS = {
     "eval-vlm": (["--vlm", "nowhere"], {"sets": {"oracle": {"modde": "subgoal"}}, "task": "box_pickup"}, "modde"),
     "export": (["--format", "llamafactory", "--data", "DATA"], {"everyy": 2}, "everyy"),
     "pipeline": ([], {"collect": {"episodes": 1}, "evaluate": {"methods": ["oracle"], "trails": 3}}, "trails"),
+    "gallery": ([], {"scael": 3}, "unknown key(s) ['scael']"),
+    "hv-demo": ([], {"points": "many"}, "points: expected an int"),
+    "llamafactory-recipe": (
+        ["--model", "m", "--data", "DATA"],
+        {"recipe": {"lora_rankk": 16}},
+        "recipe: unknown key(s) ['lora_rankk']",
+    ),
 }
 
 
@@ -57,8 +71,7 @@ def test_a_bad_config_file_is_one_line_naming_the_key_and_the_file(tmp_path, cap
     data = _dataset(tmp_path / "data")
     extra = [str(data) if a == "DATA" else a for a in extra]
     cfg = _yaml(tmp_path, bad)
-    out_flag = "--output" if command.startswith("train") else "--out"
-    rc, line = _one_line(capsys, [command, "--config", cfg, *extra, out_flag, tmp_path / "out"])
+    rc, line = _one_line(capsys, [command, "--config", cfg, *extra, *_out(command, tmp_path)])
     assert rc == 2 and expect in line and str(cfg) in line, line
     assert not (tmp_path / "out").exists()
 
@@ -73,6 +86,9 @@ BAD_SETS = {
     "eval-vlm": (["--vlm", "nowhere", "--task", "box_pickup"], "batch_size=many", "batch_size: expected an int"),
     "export": (["--format", "lerobot", "--data", "DATA"], "crf=high", "crf: expected an int"),
     "pipeline": (["--config", REPO / "configs" / "tiny.yaml"], "evaluate.trials=many", "trials: expected an int"),
+    "gallery": (["--data", "DATA"], "source=camera", "source: 'camera' is not one of ['auto', 'sim', 'synthetic']"),
+    "hv-demo": ([], "points=8", "points must be >= 16"),
+    "llamafactory-recipe": (["--model", "m", "--data", "DATA"], "recipe.precision=fp8", "recipe: precision must be"),
 }
 
 
@@ -83,8 +99,7 @@ def test_set_reaches_the_one_loader_on_every_command(tmp_path, capsys, command):
     extra = [str(data) if a == "DATA" else a for a in extra]
     if command.startswith("train"):
         extra = [*extra, "--data", data]
-    out_flag = "--output" if command.startswith("train") else "--out"
-    rc, line = _one_line(capsys, [command, *extra, "--set", override, out_flag, tmp_path / "out"])
+    rc, line = _one_line(capsys, [command, *extra, "--set", override, *_out(command, tmp_path)])
     assert rc == 2 and expect in line, line
     assert not (tmp_path / "out").exists()
 
@@ -95,12 +110,12 @@ def test_set_reaches_the_one_loader_on_every_command(tmp_path, capsys, command):
         ("train-vla", [], "data.dirs[0]"),
         ("train-vlm", [], "data.dirs[0]"),
         ("eval-vlm", ["--vlm", "nowhere"], "data[0]"),
+        ("gallery", [], "data[0]"),
     ],
 )
 def test_a_missing_data_folder_is_one_line_naming_the_key(tmp_path, capsys, command, argv, key):
-    out_flag = "--output" if command.startswith("train") else "--out"
     missing = tmp_path / "no_such_data"
-    rc, line = _one_line(capsys, [command, *argv, "--data", missing, out_flag, tmp_path / "out"])
+    rc, line = _one_line(capsys, [command, *argv, "--data", missing, *_out(command, tmp_path)])
     assert rc == 2 and key in line and str(missing) in line and "does not exist" in line, line
     assert not (tmp_path / "out").exists()
 
@@ -140,6 +155,106 @@ def test_set_values_land_in_each_commands_typed_config(tmp_path):
     args = parse(__import__("topovla_ms.train_vla", fromlist=["x"]), ["--data", tmp_path, "--set", "train.lr=1e-4"])
     typed = check_run(apply_cli(load_run_config(args.config, args.set), args))
     assert typed.train.lr == 1e-4 and typed.data.dirs == [str(tmp_path)]
+
+
+def test_flags_over_set_over_config_on_gallery_hv_demo_and_the_recipe(tmp_path):
+    """The small commands layer their settings like the others (flags over `--set` over `--config`), and
+    with none given they keep the defaults their flags had."""
+    import argparse
+
+    from topovla_ms import gallery, hv_demo
+    from topovla_ms.learners.vlm import llamafactory
+
+    def parse(module, argv):
+        p = argparse.ArgumentParser()
+        module.add_arguments(p)
+        return module.config_from_args(p.parse_args([str(a) for a in argv]))
+
+    cfg = _yaml(tmp_path, {"points": 32, "tol": 0.01}, "h.yaml")
+    assert (parse(hv_demo, []).points, parse(hv_demo, []).tol) == (64, 1e-3)
+    assert (parse(hv_demo, ["--config", cfg, "--set", "points=48"]).points, parse(hv_demo, ["--config", cfg]).tol) == (
+        48,
+        0.01,
+    )
+    assert parse(hv_demo, ["--config", cfg, "--set", "points=48", "--points", "20"]).points == 20
+
+    g = parse(gallery, [])
+    assert (g.out, g.tasks, g.source, g.seed, g.scale, g.data) == (
+        Path("docs/prompts"),
+        ["box_pickup", "cable_threading", "rope_pulling"],
+        "auto",
+        0,
+        2,
+        None,
+    )
+    cfg = _yaml(tmp_path, {"scale": 3, "tasks": ["rope_pulling"], "seed": 1}, "g.yaml")
+    g = parse(gallery, ["--config", cfg, "--set", "seed=5", "--set", "source=synthetic", "--scale", "1"])
+    assert (g.scale, g.tasks, g.seed, g.source) == (1, ["rope_pulling"], 5, "synthetic")
+
+    recipe = {"model_name_or_path": "m", "dataset_dir": "d", "lora_rank": 4, "num_gpus": 8}
+    cfg = _yaml(tmp_path, {"out": "r.yaml", "recipe": recipe}, "r.yaml")
+    r = parse(
+        llamafactory, ["--config", cfg, "--set", "recipe.lora_rank=16", "--set", "recipe.num_gpus=2", "--gpus", "1"]
+    )
+    assert (r.out, r.recipe.lora_rank, r.recipe.num_gpus, r.check_dataset) == ("r.yaml", 16, 1, True)
+    r = parse(llamafactory, ["--model", "m", "--data", "d", "--out", "o.yaml", "--no-check"])
+    assert r.recipe == llamafactory.LlamaFactoryRecipe("m", "d", "saves/topovla-qwen3vl-lora") and not r.check_dataset
+    with pytest.raises(ValueError, match="recipe: needs dataset_dir"):
+        parse(llamafactory, ["--model", "m", "--out", "o.yaml"])
+
+
+def _subparser(name: str):
+    import argparse
+
+    from topovla_ms.cli import build_parser
+
+    sub = next(a for a in build_parser(name)._actions if isinstance(a, argparse._SubParsersAction))
+    parser = sub.choices[name]
+    return parser, {s for a in parser._actions for s in a.option_strings}
+
+
+@pytest.mark.parametrize("command", sorted(set(COMMANDS) - {"tables"}))
+def test_every_command_takes_config_and_set(command):
+    assert {"--config", "--set"} <= _subparser(command)[1]
+
+
+def test_tables_is_the_one_exception_and_says_why():
+    parser, flags = _subparser("tables")  # no settings, only the results folder and the files to write
+    assert "--config" not in flags and "No --config / --set" in parser.format_help()
+
+
+def test_an_unknown_evaluate_method_is_named_by_the_loader(tmp_path, capsys):
+    from topovla_ms.config import ConfigError
+    from topovla_ms.evaluate import METHODS
+    from topovla_ms.pipeline import evaluate_config
+
+    cfg = _yaml(tmp_path, {"collect": {"episodes": 1}, "evaluate": {"methods": ["oracle", "ourz"]}})
+    rc, line = _one_line(capsys, ["pipeline", "--config", cfg, "--out", tmp_path / "out"])
+    assert rc == 2 and str(cfg) in line and "pipeline section 'evaluate'" in line, line
+    assert f"methods[1]: 'ourz' is not one of {list(METHODS)}" in line, line
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ConfigError, match="methods: expected a list, got 'oracle'"):
+        evaluate_config({"methods": "oracle"})
+    names, ev = evaluate_config({"methods": ["oracle", "base"], "trials": 3})
+    assert names == ["oracle", "base"] and ev.trials == 3
+    assert evaluate_config({})[0] == ["base", "peek", "ours"]  # the default set, unchanged
+
+
+def test_a_pipeline_top_level_error_names_the_file(tmp_path, capsys):
+    for i, (bad, expect) in enumerate(
+        [
+            ({"colect": {"episodes": 1}}, "unknown pipeline config keys ['colect']"),
+            ({"collect": {"episodes": 1}, "jobs": "many"}, "jobs: expected an int"),
+            ({"collect": [1]}, "section 'collect' must be a mapping"),
+        ]
+    ):
+        cfg = _yaml(tmp_path, bad, f"p{i}.yaml")
+        rc, line = _one_line(capsys, ["pipeline", "--config", cfg, "--out", tmp_path / "out"])
+        assert rc == 2 and line.startswith(f"topovla pipeline: error: {cfg}: ") and expect in line, line
+    tiny = REPO / "configs" / "tiny.yaml"
+    rc, line = _one_line(capsys, ["pipeline", "--config", tiny, "--set", "evaluat.trials=3", "--out", tmp_path / "out"])
+    assert rc == 2 and f"{tiny}: unknown pipeline config keys ['evaluat']" in line, line
+    assert not (tmp_path / "out").exists()
 
 
 def test_the_model_section_is_checked_against_the_registered_policys_dataclass():

@@ -294,7 +294,31 @@ def test_line_width_and_arrow_scale_with_resolution():
     assert DEFAULT_STYLE.arrow_px(896, 896) == pytest.approx(2 * DEFAULT_STYLE.arrow_px(448, 448))
     big = PromptStyle(line_width=0.03)
     assert big.line_px(224, 224) > DEFAULT_STYLE.line_px(224, 224)
-    assert PromptStyle.from_dict(DEFAULT_STYLE.to_dict()) == DEFAULT_STYLE
+
+
+def test_saved_styles_load_through_the_config_loader():
+    """A style saved beside a dataset or checkpoint (JSON: tuples become lists) reads back as the same
+    style through `config.build`, and a stray key is refused, naming it."""
+    import json
+
+    from topovla_ms.config import ConfigError, build, to_dict
+
+    for style in (PromptStyle(correction_color=(1, 2, 3), alpha=0.5), PeekStyle(path_color_end=(200, 0, 0))):
+        saved = json.loads(json.dumps(to_dict(style)))
+        assert isinstance(saved[next(iter(saved))], list)
+        assert build(type(style), saved) == style and build(type(style), {}) == type(style)()
+    assert build(PromptStyle, {"alpha": 1}).alpha == 1.0
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['colour'\]"):
+        build(PromptStyle, {"colour": [0, 0, 0]})
+    with pytest.raises(ConfigError, match="correction_color: expected 3 items"):
+        build(PromptStyle, {"correction_color": [0, 0]})
+    with pytest.raises(ConfigError, match="mask_shape must be 'square' or 'disk'"):
+        build(PeekStyle, {"mask_shape": "star"})
+    from topovla_ms.data.loader import LoaderConfig
+
+    saved = to_dict(LoaderConfig(peek_style=PeekStyle(line_width=0.02)))  # train_config.json's `data` section
+    assert build(LoaderConfig, saved).peek_style == PeekStyle(line_width=0.02)
+    assert LoaderConfig(peek_style=saved["peek_style"]).peek_style == PeekStyle(line_width=0.02)
 
 
 def test_render_rejects_bad_input():

@@ -33,20 +33,29 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
 
 from topovla_ms.report import TrialResult, write_report
 
-METHODS = ("base", "peek", "peek-train", "ours", "ours-noprompt", "ours-gt", "oracle")
+Method = Literal["base", "peek", "peek-train", "ours", "ours-noprompt", "ours-gt", "oracle"]
+METHODS: tuple[str, ...] = get_args(Method)
 PEEK_METHODS = ("peek", "peek-train")
 VLM_METHODS = ("ours", *PEEK_METHODS)
 _TRIALS_FILE = "trials.jsonl"
 _KEY_FILE = "trials_key.json"
 # EvalConfig fields that do not change a trial's outcome (left out of the trial log's key)
 _NOT_IN_KEY = ("trials", "workers", "videos", "video_fps", "torch_threads")
+
+
+@dataclass
+class EvaluateStage:
+    """What the pipeline's ``evaluate`` section adds to an `EvalConfig`: the methods to run (their checkpoints
+    come from the stages). Typed, so the loader names an unknown method and lists `METHODS`."""
+
+    methods: list[Method] = field(default_factory=lambda: ["base", "peek", "ours"])
 
 
 @dataclass

@@ -27,6 +27,7 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -758,17 +759,50 @@ def data_panels(dirs: list[Path], scale: int = 2) -> dict[str, list[dict]]:
     return out
 
 
+@dataclass
+class GalleryConfig:
+    """`topovla gallery`'s settings (`--config` / `--set`; the flags are shorthands on top)."""
+
+    out: Path = Path("docs/prompts")  # output folder
+    tasks: list[str] = field(default_factory=lambda: list(SYNTHETIC))  # keys of SYNTHETIC
+    source: Literal["auto", "sim", "synthetic"] = "auto"  # auto: the simulator where available
+    seed: int = 0  # first env seed tried for simulator scenes
+    scale: int = 2  # panel enlargement factor (nearest neighbour)
+    data: list[Path] | None = None  # dataset folders (collect + augment outputs): Algorithm 1's recorded frames
+
+    def __post_init__(self) -> None:
+        from topovla_ms.config import check_exists
+
+        unknown = [t for t in self.tasks if t not in SYNTHETIC]
+        if unknown:
+            raise ValueError(f"tasks: unknown task(s) {unknown}; known: {list(SYNTHETIC)}")
+        if self.scale < 1:
+            raise ValueError(f"scale must be >= 1, got {self.scale}")
+        check_exists(self.data, "data", kind="dataset folder")  # at load, before anything is drawn
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("docs/prompts"), help="output folder (default docs/prompts)")
-    parser.add_argument("--tasks", nargs="+", default=list(SYNTHETIC), choices=list(SYNTHETIC))
+    parser.add_argument("--config", type=Path, default=None, help="YAML with GalleryConfig fields; flags override it")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any GalleryConfig field, e.g. --set scale=3",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default docs/prompts)")
+    parser.add_argument("--tasks", nargs="+", default=None, choices=list(SYNTHETIC), help="default: all")
     parser.add_argument(
         "--source",
         choices=("auto", "sim", "synthetic"),
-        default="auto",
+        default=None,
         help="scenes from the simulator, the synthetic renderer, or sim where available (default)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="first env seed tried for simulator scenes")
-    parser.add_argument("--scale", type=int, default=2, help="panel enlargement factor (nearest neighbour)")
+    parser.add_argument("--seed", type=int, default=None, help="first env seed tried for simulator scenes (default: 0)")
+    parser.add_argument(
+        "--scale", type=int, default=None, help="panel enlargement factor, nearest neighbour (default: 2)"
+    )
     parser.add_argument(
         "--data",
         type=Path,
@@ -778,10 +812,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def config_from_args(args: argparse.Namespace) -> GalleryConfig:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given (`config.load_config`)."""
+    from topovla_ms.config import load_config, to_dict
+
+    flags = {
+        "out": args.out,
+        "tasks": args.tasks,
+        "source": args.source,
+        "seed": args.seed,
+        "scale": args.scale,
+        "data": args.data,
+    }
+    cfg = load_config(GalleryConfig, getattr(args, "config", None), list(getattr(args, "overrides", [])))
+    given = {k: v for k, v in flags.items() if v is not None}
+    return load_config(GalleryConfig, {**to_dict(cfg), **given}) if given else cfg
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.scale < 1:
-        raise ValueError(f"--scale must be >= 1, got {args.scale}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    cfg = config_from_args(args)
+    cfg.out.mkdir(parents=True, exist_ok=True)
     lines = [
         "# Prompt gallery",
         "",
@@ -792,34 +842,34 @@ def run(args: argparse.Namespace) -> int:
         "time gradient). The *target* is the VLM's text target for the panel.",
         "",
     ]
-    recorded = data_panels(args.data, args.scale) if args.data else {}
-    for task in args.tasks:
+    recorded = data_panels(cfg.data, cfg.scale) if cfg.data else {}
+    for task in cfg.tasks:
         if task in recorded:
             items, sc = list(recorded[task]), None
             lines += [f"## {task} (recorded data)", ""]
             have = {item["name"] for item in items}
             missing = [k for k in ("correction", "continuation", "peek") if f"{task}_{k}" not in have]
             if missing:  # e.g. no continuation episode in the data: that panel from the --source scene
-                sc = build_scenario(task, args.source, args.seed)
+                sc = build_scenario(task, cfg.source, cfg.seed)
                 extra = [item for item in render_scenario(sc) if item["name"] in {f"{task}_{k}" for k in missing}]
                 for item in extra:
                     item["note"] += f" ({sc.source} scene: the data holds no such episode)"
                 items += extra
         else:
-            sc = build_scenario(task, args.source, args.seed)
+            sc = build_scenario(task, cfg.source, cfg.seed)
             items = render_scenario(sc)
             lines += [f"## {task} ({sc.source} scene)", ""]
             lines += [f"- note: {n}" for n in sc.notes]
         for item in items:
-            path = args.out / f"{item['name']}.png"
+            path = cfg.out / f"{item['name']}.png"
             if not cv2.imwrite(str(path), np.ascontiguousarray(item["image"][..., ::-1])):
                 raise OSError(f"could not write {path}")
             print(f"wrote {path}")
             lines += [f"![{item['name']}]({item['name']}.png)", "", f"{item['note']}. Target: `{item['target']}`", ""]
         if sc is not None and sc.correction_path is None:
             lines += [f"No correction panel: {sc.correction_note}.", ""]
-    (args.out / "index.md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.out / 'index.md'}")
+    (cfg.out / "index.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {cfg.out / 'index.md'}")
     return 0
 
 

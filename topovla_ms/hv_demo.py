@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
 if TYPE_CHECKING:  # torch is imported lazily so `topovla --help` stays fast
@@ -87,9 +89,41 @@ def example_pairs(n: int = 64) -> dict[str, ExamplePair]:
     }
 
 
+@dataclass
+class HvDemoConfig:
+    """`topovla hv-demo`'s settings (`--config` / `--set`; the flags are shorthands on top)."""
+
+    points: int = 64  # points per example loop
+    tol: float = 1e-3  # contact tolerance for the valid flag (loop units)
+
+    def __post_init__(self) -> None:
+        if self.points < 16:  # at load, naming the key, rather than inside `example_pairs`
+            raise ValueError(f"points must be >= 16 to resolve the example curves, got {self.points}")
+        if not (math.isfinite(self.tol) and self.tol >= 0):
+            raise ValueError(f"tol must be a finite number >= 0, got {self.tol}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--points", type=int, default=64, help="points per example loop (>= 16)")
-    parser.add_argument("--tol", type=float, default=1e-3, help="contact tolerance for the valid flag")
+    parser.add_argument("--config", type=Path, default=None, help="YAML with HvDemoConfig fields; flags override it")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any HvDemoConfig field, e.g. --set points=128",
+    )
+    parser.add_argument("--points", type=int, default=None, help="points per example loop, >= 16 (default: 64)")
+    parser.add_argument("--tol", type=float, default=None, help="contact tolerance for the valid flag (default: 1e-3)")
+
+
+def config_from_args(args: argparse.Namespace) -> HvDemoConfig:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given (`config.load_config`)."""
+    from topovla_ms.config import load_config, to_dict
+
+    cfg = load_config(HvDemoConfig, getattr(args, "config", None), list(getattr(args, "overrides", [])))
+    given = {k: v for k, v in {"points": args.points, "tol": args.tol}.items() if v is not None}
+    return load_config(HvDemoConfig, {**to_dict(cfg), **given}) if given else cfg
 
 
 def run(args: argparse.Namespace) -> int:
@@ -97,11 +131,12 @@ def run(args: argparse.Namespace) -> int:
 
     from topovla_ms.topology import hv_signature
 
-    pairs = example_pairs(args.points)
+    cfg = config_from_args(args)
+    pairs = example_pairs(cfg.points)
     names = list(pairs)
     loops = torch.stack([pairs[k].a for k in names])
     obstacles = torch.stack([pairs[k].b for k in names])
-    res = hv_signature(loops, obstacles, tol=args.tol)
+    res = hv_signature(loops, obstacles, tol=cfg.tol)
     rows = [("example", "h^v", "expected", "raw Lk", "|Lk - h^v|", "valid", "min dist")]
     for i, k in enumerate(names):
         value = float(res.value[i])
@@ -125,5 +160,5 @@ def run(args: argparse.Namespace) -> int:
     if wrong:
         print(f"MISMATCH for {wrong}")
         return 1
-    print(f"all {len(names)} examples match their known linking numbers ({args.points} points per loop)")
+    print(f"all {len(names)} examples match their known linking numbers ({cfg.points} points per loop)")
     return 0

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -71,7 +71,8 @@ class PeekStyle:
     """PEEK's drawing convention; sizes are fractions of ``min(H, W)``.
 
     PEEK's released code uses a 3 px line, 2 px RDP tolerance and 10-25 px mask squares at its policy
-    resolutions; the defaults here reproduce those proportions at 224 px.
+    resolutions; the defaults here reproduce those proportions at 224 px. Saved and read back like
+    `PromptStyle` (``config.to_dict`` / ``config.build``).
     """
 
     path_color_start: tuple[int, int, int] = (64, 0, 0)  # RGB, first path segment (dark red)
@@ -102,16 +103,6 @@ class PeekStyle:
 
     def mask_px(self, height: int, width: int) -> int:
         return max(1, int(round(self.mask_half_size * min(height, width))))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> PeekStyle:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown PeekStyle fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 DEFAULT_PEEK_STYLE = PeekStyle()

@@ -133,22 +133,24 @@ def resolve_config(
 
     Relative presets are looked up in `base_dir` (default: the working directory), then beside the config
     file's folder's parent (presets are written relative to the repository root), then in this checkout."""
-    from topovla_ms.config import apply_overrides, check_fields
+    from topovla_ms.config import ConfigError, apply_overrides, check_fields
 
     roots = [base_dir or Path.cwd()]
     if isinstance(path_or_dict, Mapping):
         cfg = copy.deepcopy(dict(path_or_dict))
+        where = ""
     else:
         cfg = _read_yaml(path_or_dict)
         roots.append(Path(path_or_dict).resolve().parent.parent)
+        where = f"{path_or_dict}: "  # top-level errors name the file, as the section errors do
     roots.append(REPO_ROOT)
-    _check_top_level(cfg)
+    _check_top_level(cfg, where)
     for stage in STAGE_NAMES:
         section = cfg.get(stage)
         if section is None:
             continue
         if not isinstance(section, Mapping):
-            raise ValueError(f"section {stage!r} must be a mapping")
+            raise ValueError(f"{where}section {stage!r} must be a mapping")
         section = dict(section)
         preset = section.pop("preset", None)
         if preset is not None:
@@ -156,19 +158,22 @@ def resolve_config(
         cfg[stage] = section
     if overrides:
         cfg = apply_overrides(cfg, overrides)
-        _check_top_level(cfg)
-    check_fields(PipelineConfig, cfg)  # the top level's types; each stage's section is checked by its stage
+        _check_top_level(cfg, where)
+    try:
+        check_fields(PipelineConfig, cfg)  # the top level's types; each stage's section is checked by its stage
+    except ConfigError as e:
+        raise ConfigError(f"{where}{e}") from None
     cfg.setdefault("task", "box_pickup")
     cfg.setdefault("seed", 0)
     cfg.setdefault("out_dir", "runs/quickstart")
     return cfg
 
 
-def _check_top_level(cfg: Mapping[str, Any]) -> None:
+def _check_top_level(cfg: Mapping[str, Any], where: str = "") -> None:
     allowed = [f.name for f in fields(PipelineConfig)]
     unknown = sorted(set(cfg) - set(allowed))
     if unknown:
-        raise ValueError(f"unknown pipeline config keys {unknown}; allowed: {allowed}")
+        raise ValueError(f"{where}unknown pipeline config keys {unknown}; allowed: {allowed}")
 
 
 # ------------------------------------------------------------------------------------------ stages
@@ -369,8 +374,12 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
         if name == "train_vlm" and section.get("hv_configurations"):
             section["hv_configurations"] = {"task": cfg["task"], **section["hv_configurations"]}
         if name == "evaluate":
+            from topovla_ms.evaluate import EvaluateStage
+
             section = {"task": cfg["task"], **section}
-            methods = section.get("methods", ["base", "peek", "ours"])
+            methods = section.get("methods", EvaluateStage().methods)
+            if not isinstance(methods, list):  # reported, naming the key, by `validate_stages`
+                methods = []
             deps = {
                 "base": ["train_base"],
                 "ours": ["train_vla", "train_vlm"],
@@ -380,7 +389,7 @@ def build_stages(cfg: Mapping[str, Any]) -> list[Stage]:
                 "peek-train": ["train_peek_vla_dtrain", "train_peek_vlm_dtrain"],
                 "oracle": [],
             }
-            need = sorted({d for m in methods for d in deps.get(m, [])}, key=STAGE_NAMES.index)
+            need = sorted({d for m in methods if isinstance(m, str) for d in deps.get(m, [])}, key=STAGE_NAMES.index)
             missing = [d for d in need if d not in present]
             if missing:
                 raise ValueError(f"evaluate's methods {methods} need the stages {missing}, absent from the config")
@@ -410,16 +419,14 @@ def split_train_section(name: str, section: Mapping[str, Any]) -> tuple[dict, An
 
 
 def evaluate_config(section: Mapping[str, Any]) -> tuple[list[str], Any]:
-    """The ``evaluate`` section -> (method names, `EvalConfig`)."""
-    from topovla_ms.config import ConfigError, load_config
-    from topovla_ms.evaluate import METHODS, EvalConfig
+    """The ``evaluate`` section -> (method names, `EvalConfig`); ``methods`` is `evaluate.EvaluateStage`'s,
+    the rest `EvalConfig`'s, both checked by the loader."""
+    from topovla_ms.config import build, load_config
+    from topovla_ms.evaluate import EvalConfig, EvaluateStage
 
     s = dict(section)
-    methods = s.pop("methods", ["base", "peek", "ours"])
-    bad = [m for m in methods if m not in METHODS] if isinstance(methods, list) else [methods]
-    if bad:
-        raise ConfigError(f"methods: unknown method(s) {bad}; known: {list(METHODS)}")
-    return list(methods), load_config(EvalConfig, s)
+    own = build(EvaluateStage, {f.name: s.pop(f.name) for f in fields(EvaluateStage) if f.name in s})
+    return list(own.methods), load_config(EvalConfig, s)
 
 
 def check_section(name: str, section: Mapping[str, Any]) -> Any:

@@ -20,7 +20,7 @@ import enum
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -499,8 +499,9 @@ class PromptStyle:
     """The drawing convention shared by dataset reading, VLA training and deployment.
 
     Sizes are fractions of ``min(H, W)`` so a prompt looks the same at every resolution. Colours are
-    RGB (the images are RGB). Save ``to_dict()`` beside a dataset or checkpoint and rebuild with
-    ``from_dict`` so deployment draws exactly what training drew.
+    RGB (the images are RGB). Save ``config.to_dict(style)`` beside a dataset or checkpoint and rebuild with
+    ``config.build(PromptStyle, d)`` (saved lists back to tuples, unknown keys refused) so deployment draws
+    exactly what training drew.
     """
 
     correction_color: tuple[int, int, int] = (0, 255, 255)  # cyan, as in the paper's figures
@@ -539,17 +540,6 @@ class PromptStyle:
 
     def arrow_px(self, height: int, width: int) -> float:
         return max(float(self.min_arrow_px), self.arrow_length * min(height, width))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> PromptStyle:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown PromptStyle fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 DEFAULT_STYLE = PromptStyle()

@@ -273,6 +273,11 @@ def compose(root: str | Path) -> tuple[str, dict]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    # the one command without --config / --set: the tables have no settings, only where to read and write
+    p.epilog = (
+        "No --config / --set: the tables have no settings to configure, only the results folder to read "
+        "(each run's settings are in its own pipeline_config.yaml) and the files to write."
+    )
     p.add_argument("root", nargs="?", default="results", help="results folder: <task>/seed<k>/ (default: %(default)s)")
     p.add_argument("--json", help="also write the numbers as JSON to this file")
     p.add_argument("--out", help="also write the markdown to this file")

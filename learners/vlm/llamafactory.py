@@ -35,7 +35,7 @@ class LlamaFactoryRecipe:
 
     model_name_or_path: str  # local Qwen3-VL-8B-Instruct folder (or hub id where the user has access)
     dataset_dir: str  # the `topovla export --format llamafactory` output folder
-    output_dir: str
+    output_dir: str = "saves/topovla-qwen3vl-lora"  # LLaMA-Factory's output folder
     task: str = "box_pickup"  # picks the learning rate
     dataset_name: str = "topovla"  # the export's name: datasets {name}_hv and {name}_waypoints
     calls: tuple[str, ...] = ("hv", "waypoints")
@@ -189,33 +189,71 @@ def import_llamafactory_adapter(
 
 
 # ----------------------------------------------------------------------------------------- command line
+@dataclass
+class RecipeConfig:
+    """`topovla llamafactory-recipe`'s settings (`--config` / `--set recipe.lora_rank=16`; the flags are
+    shorthands on top). The recipe's required keys may come from the file or from `--model` / `--data`."""
+
+    out: str  # the YAML file to write
+    recipe: LlamaFactoryRecipe
+    check_dataset: bool = True  # require the export's dataset_info.json to list the recipe's datasets
+
+
+# flag -> the RecipeConfig key it sets
+FLAG_KEYS = {
+    "out": "out",
+    "model": "recipe.model_name_or_path",
+    "data": "recipe.dataset_dir",
+    "output_dir": "recipe.output_dir",
+    "task": "recipe.task",
+    "name": "recipe.dataset_name",
+    "lr": "recipe.learning_rate",
+    "gpus": "recipe.num_gpus",
+    "per_device_batch": "recipe.per_device_train_batch_size",
+    "precision": "recipe.precision",
+}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="local Qwen3-VL folder (model_name_or_path)")
-    parser.add_argument("--data", required=True, help="the LLaMA-Factory export folder (dataset_dir)")
-    parser.add_argument("--out", required=True, help="YAML file to write")
-    parser.add_argument("--output-dir", default="saves/topovla-qwen3vl-lora", help="LLaMA-Factory output_dir")
-    parser.add_argument("--task", default="box_pickup", choices=sorted(PAPER_LR))
-    parser.add_argument("--name", default="topovla", help="dataset name used at export")
+    parser.add_argument("--config", type=Path, default=None, help="YAML with RecipeConfig fields; flags override it")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any RecipeConfig field, e.g. --set recipe.lora_rank=16",
+    )
+    parser.add_argument("--model", default=None, help="local Qwen3-VL folder (recipe.model_name_or_path)")
+    parser.add_argument("--data", default=None, help="the LLaMA-Factory export folder (recipe.dataset_dir)")
+    parser.add_argument("--out", default=None, help="YAML file to write")
+    parser.add_argument(
+        "--output-dir", default=None, help="LLaMA-Factory output_dir (default: saves/topovla-qwen3vl-lora)"
+    )
+    parser.add_argument("--task", default=None, choices=sorted(PAPER_LR), help="default: box_pickup")
+    parser.add_argument("--name", default=None, help="dataset name used at export (default: topovla)")
     parser.add_argument("--lr", type=float, default=None, help="override the paper's learning rate")
-    parser.add_argument("--gpus", type=int, default=4)
-    parser.add_argument("--per-device-batch", type=int, default=1)
-    parser.add_argument("--precision", default="fp16", choices=["fp16", "bf16", "fp32"])
+    parser.add_argument("--gpus", type=int, default=None, help="default: 4")
+    parser.add_argument("--per-device-batch", type=int, default=None, help="default: 1")
+    parser.add_argument("--precision", default=None, choices=["fp16", "bf16", "fp32"], help="default: fp16")
     parser.add_argument("--no-check", action="store_true", help="do not require dataset_info.json to exist")
 
 
+def config_from_args(args: argparse.Namespace) -> RecipeConfig:
+    """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given, built once
+    (`config.load_config`): the recipe's required keys may come from any of the three."""
+    from topovla_ms.config import load_config, parse_overrides
+
+    given = {key: getattr(args, flag) for flag, key in FLAG_KEYS.items() if getattr(args, flag) is not None}
+    if args.no_check:
+        given["check_dataset"] = False
+    return load_config(RecipeConfig, args.config, {**parse_overrides(args.overrides), **given})
+
+
 def run(args: argparse.Namespace) -> int:
-    recipe = LlamaFactoryRecipe(
-        model_name_or_path=args.model,
-        dataset_dir=args.data,
-        output_dir=args.output_dir,
-        task=args.task,
-        dataset_name=args.name,
-        learning_rate=args.lr,
-        num_gpus=args.gpus,
-        per_device_train_batch_size=args.per_device_batch,
-        precision=args.precision,
-    )
-    path = write_llamafactory_yaml(args.out, recipe, check_dataset=not args.no_check)
+    cfg = config_from_args(args)
+    recipe = cfg.recipe
+    path = write_llamafactory_yaml(cfg.out, recipe, check_dataset=cfg.check_dataset)
     print(
         f"wrote {path}: lr {recipe.learning_rate:g}, global batch {recipe.global_batch_size} = "
         f"{recipe.per_device_train_batch_size} x {recipe.num_gpus} GPUs "

@@ -91,8 +91,10 @@ class LoaderConfig:
             raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {self.prompts!r}")
         if isinstance(self.peek_labels, Mapping):  # from YAML
             self.peek_labels = PeekLabelConfig(**self.peek_labels)
-        if isinstance(self.peek_style, Mapping):
-            self.peek_style = PeekStyle.from_dict(self.peek_style)
+        if isinstance(self.peek_style, Mapping):  # built directly from saved data (the loader builds it typed)
+            from topovla_ms.config import build
+
+            self.peek_style = build(PeekStyle, self.peek_style, "peek_style")
         if self.peek_max_paths < 1:
             raise ValueError("peek_max_paths must be >= 1")
         if self.peek_labels.max_path_points > self.peek_max_path_points:
