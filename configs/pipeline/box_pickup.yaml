@@ -18,8 +18,9 @@ train_base:
   # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
   preset: &vla_recipe configs/vla/cpu.yaml   # issue 13's recipe (BENCHMARKS "VLA learning")
   train: &vla_train {steps: 1000}
-augment:
-  episodes: 10
+augment:                       # Algorithm 1 with pi_base: D_corr and D_cont
+  episodes: 40                 # 10 gave 5 corrections and ours-gt lifted 0 of 19 validation mismatched starts;
+                               # 40 gave 26 and 9 of 19 (BENCHMARKS, "Results protocol")
   seed: 10000
   image_size: [128, 128]
   mismatch_prob: 0.5
