@@ -35,7 +35,7 @@ from typing import Any
 import torch
 from mani_skill.utils import gym_utils
 
-from topovla_ms.config import load_config, to_dict
+from topovla_ms.config import add_set_argument, load_config, to_dict
 
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
 
@@ -614,14 +614,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
-        "--set",
-        dest="set_overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any AugmentConfig field (dotted for nested), e.g. --set rrt.time_limit_s=2",
-    )
+    add_set_argument(p, "rrt.time_limit_s=2", what="AugmentConfig field (dotted for nested)", dest="set_overrides")
     p.add_argument("overrides", nargs="*", help="the same KEY=VALUE overrides without --set (older spelling)")
 
 

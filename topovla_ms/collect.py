@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from topovla_ms.config import load_config, to_dict
+from topovla_ms.config import add_set_argument, load_config, to_dict
 
 _FIELDS_NOT_IN_DATASET_KEY = ("episodes", "out", "resume", "progress", "on_error", "max_initial_errors")
 
@@ -228,14 +228,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="recorded image size")
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode")
     p.add_argument("--keep-failed", action="store_true", default=None, help="also store failed episodes")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any CollectConfig field, e.g. --set env_kwargs.mismatch_prob=0.1",
-    )
+    add_set_argument(p, "env_kwargs.mismatch_prob=0.1", what="CollectConfig field")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -204,6 +204,19 @@ def _set_path(tree: dict, dotted: str, value: Any) -> None:
     node[keys[-1]] = value
 
 
+def add_set_argument(parser: Any, example: str, *, what: str = "field", dest: str = "overrides") -> None:
+    """The one ``--set KEY=VALUE`` flag of every command (repeatable, dotted keys for nested sections,
+    values parsed as YAML by `parse_overrides`); ``example`` is shown in the help."""
+    parser.add_argument(
+        "--set",
+        dest=dest,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override any {what}, e.g. --set {example}",
+    )
+
+
 def parse_overrides(overrides: Sequence[str] | Mapping[str, Any] | None) -> dict[str, Any]:
     """`["a.b=3", "c=[1, 2]"]` -> `{"a.b": 3, "c": [1, 2]}`; values are parsed as YAML scalars."""
     if overrides is None:

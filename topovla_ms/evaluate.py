@@ -38,6 +38,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 import torch
 
+from topovla_ms.config import add_set_argument
 from topovla_ms.report import TrialResult, write_report
 
 Method = Literal["base", "peek", "peek-train", "ours", "ours-noprompt", "ours-gt", "oracle"]
@@ -730,14 +731,7 @@ def evaluate(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # flags left unset keep the --config file's value, else EvalConfig's default (shown)
     p.add_argument("--config", type=Path, default=None, help="YAML with EvalConfig fields; flags and --set override it")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any EvalConfig field, e.g. --set gt_prompts.num_candidates=4",
-    )
+    add_set_argument(p, "gt_prompts.num_candidates=4", what="EvalConfig field")
     p.add_argument("--task", default=None, help="a task name (default: box_pickup)")
     p.add_argument(
         "--method",

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 
+from topovla_ms.config import add_set_argument
 from topovla_ms.peek import PeekLabelConfig, draw_peek, format_peek, peek_labels
 from topovla_ms.prompts import (
     Camera,
@@ -783,14 +784,7 @@ class GalleryConfig:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="YAML with GalleryConfig fields; flags override it")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any GalleryConfig field, e.g. --set scale=3",
-    )
+    add_set_argument(parser, "scale=3", what="GalleryConfig field")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default docs/prompts)")
     parser.add_argument("--tasks", nargs="+", default=None, choices=list(SYNTHETIC), help="default: all")
     parser.add_argument(

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
+from topovla_ms.config import add_set_argument
+
 if TYPE_CHECKING:  # torch is imported lazily so `topovla --help` stays fast
     from torch import Tensor
 
@@ -105,14 +107,7 @@ class HvDemoConfig:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="YAML with HvDemoConfig fields; flags override it")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any HvDemoConfig field, e.g. --set points=128",
-    )
+    add_set_argument(parser, "points=128", what="HvDemoConfig field")
     parser.add_argument("--points", type=int, default=None, help="points per example loop, >= 16 (default: 64)")
     parser.add_argument("--tol", type=float, default=None, help="contact tolerance for the valid flag (default: 1e-3)")
 

@@ -23,6 +23,7 @@ from typing import Any, Literal
 
 import yaml
 
+from topovla_ms.config import add_set_argument
 from topovla_ms.stages import Stage, StageOutcome, read_marker, run_stages
 
 DEFAULT_CONFIG = "configs/quickstart.yaml"
@@ -537,14 +538,7 @@ def write_timings(root: Path, outcomes: list[StageOutcome], call_seconds: float)
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=DEFAULT_CONFIG, help="pipeline YAML (default: %(default)s)")
     p.add_argument("--out", help="output folder (default: the config's out_dir)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any entry of the resolved config (presets inlined), e.g. --set evaluate.trials=60",
-    )
+    add_set_argument(p, "evaluate.trials=60", what="entry of the resolved config (presets inlined)")
     p.add_argument("--only", action="append", choices=STAGE_NAMES, help="run only this stage (repeatable)")
     p.add_argument("--force", action="append", default=[], choices=STAGE_NAMES, help="re-run this stage")
     p.add_argument("--jobs", type=int, help="stages run at once when independent (default: the config's jobs)")

@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 import torch
 
-from topovla_ms.config import ConfigError, build, check_exists, to_dict
+from topovla_ms.config import ConfigError, add_set_argument, build, check_exists, to_dict
 from topovla_ms.learners.train import (
     TrainResult,
     TrainRunConfig,
@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the output folder's latest checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace the run already in the output folder")
     p.add_argument("--init-from", help="fine-tune from this checkpoint (fresh optimizer and schedule)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any preset entry")
+    add_set_argument(p, "train.steps=2000", what="preset entry (SECTION.KEY)", dest="set")
 
 
 @dataclass

@@ -38,6 +38,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from topovla_ms.config import add_set_argument
+
 # configuration i resets with seed + i; the default is the val split's first (topovla_ms.splits.EVAL_VLM)
 HELDOUT_SEED = 500_000
 DATASET_KIND = "vlm_configurations"  # manifest config "kind" of a sample_configurations folder
@@ -983,14 +985,7 @@ def run_eval_vlm_section(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # flags left unset keep the --config file's value, else EvalVLMConfig's default (shown)
     p.add_argument("--config", help="YAML with EvalVLMConfig fields (the pipeline's eval_vlm section)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any EvalVLMConfig field, e.g. --set sets.oracle.configurations=50",
-    )
+    add_set_argument(p, "sets.oracle.configurations=50", what="EvalVLMConfig field")
     p.add_argument("--vlm", required=True, help="VLM checkpoint (or run folder)")
     p.add_argument(
         "--data", nargs="+", default=None, help="dataset folders to evaluate on (e.g. held-out augmentation)"

@@ -24,7 +24,7 @@ from typing import Any
 
 import yaml
 
-from topovla_ms.config import to_dict
+from topovla_ms.config import add_set_argument, to_dict
 
 PAPER_LR = {"box_pickup": 5e-5, "cable_threading": 1e-4, "rope_pulling": 1e-4}
 
@@ -216,14 +216,7 @@ FLAG_KEYS = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="YAML with RecipeConfig fields; flags override it")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any RecipeConfig field, e.g. --set recipe.lora_rank=16",
-    )
+    add_set_argument(parser, "recipe.lora_rank=16", what="RecipeConfig field")
     parser.add_argument("--model", default=None, help="local Qwen3-VL folder (recipe.model_name_or_path)")
     parser.add_argument("--data", default=None, help="the LLaMA-Factory export folder (recipe.dataset_dir)")
     parser.add_argument("--out", default=None, help="YAML file to write")

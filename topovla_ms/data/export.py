@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from topovla_ms.config import add_set_argument
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # flags left unset keep the --config file's value, else the export config's default
@@ -14,14 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--config",
         help="YAML with the format's export config fields (LeRobotExportConfig / LlamaFactoryExportConfig)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any export config field, e.g. --set crf=23 (lerobot) or --set image_format=jpg",
-    )
+    add_set_argument(p, "crf=23 (lerobot) or --set image_format=jpg", what="export config field")
     p.add_argument("--format", required=True, choices=("lerobot", "llamafactory"))
     p.add_argument("--data", required=True, nargs="+", type=Path, help="one or more dataset folders")
     p.add_argument("--out", required=True, type=Path, help="output folder (must be empty or absent)")
