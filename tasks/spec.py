@@ -2,8 +2,8 @@
 
 The env (`tasks/<task>.py`) is what the policy sees; the spec is declared beside the task's oracle
 (`planning/<task>_oracle.py`, the privileged side) and registered by one line in `tasks/__init__.py`.
-Stage modules (collect, augment, evaluate, vlm_eval, gallery) read the spec and never branch on a
-task's name.
+Stage modules (collect, augment, evaluate, vlm_eval) read the spec and never branch on a task's name; the
+gallery reads recorded datasets and names no task at all.
 """
 
 from __future__ import annotations

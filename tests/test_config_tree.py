@@ -55,7 +55,7 @@ BAD_CONFIGS = {
     "eval-vlm": (["--vlm", "nowhere"], {"sets": {"oracle": {"modde": "subgoal"}}, "task": "box_pickup"}, "modde"),
     "export": (["--format", "llamafactory", "--data", "DATA"], {"everyy": 2}, "everyy"),
     "pipeline": ([], {"collect": {"episodes": 1}, "evaluate": {"methods": ["oracle"], "trails": 3}}, "trails"),
-    "gallery": ([], {"scael": 3}, "unknown key(s) ['scael']"),
+    "gallery": (["--data", "DATA"], {"scael": 3}, "unknown key(s) ['scael']"),
     "hv-demo": ([], {"points": "many"}, "points: expected an int"),
     "llamafactory-recipe": (
         ["--model", "m", "--data", "DATA"],
@@ -86,7 +86,7 @@ BAD_SETS = {
     "eval-vlm": (["--vlm", "nowhere", "--task", "box_pickup"], "batch_size=many", "batch_size: expected an int"),
     "export": (["--format", "lerobot", "--data", "DATA"], "crf=high", "crf: expected an int"),
     "pipeline": (["--config", REPO / "configs" / "tiny.yaml"], "evaluate.trials=many", "trials: expected an int"),
-    "gallery": (["--data", "DATA"], "source=camera", "source: 'camera' is not one of ['auto', 'sim', 'synthetic']"),
+    "gallery": (["--data", "DATA"], "scale=x", "scale: expected an int, got 'x'"),
     "hv-demo": ([], "points=8", "points must be >= 16"),
     "llamafactory-recipe": (["--model", "m", "--data", "DATA"], "recipe.precision=fp8", "recipe: precision must be"),
 }
@@ -117,6 +117,15 @@ def test_a_missing_data_folder_is_one_line_naming_the_key(tmp_path, capsys, comm
     missing = tmp_path / "no_such_data"
     rc, line = _one_line(capsys, [command, *argv, "--data", missing, *_out(command, tmp_path)])
     assert rc == 2 and key in line and str(missing) in line and "does not exist" in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def test_gallery_without_data_is_one_line_naming_it(tmp_path, capsys):
+    """The gallery draws recorded datasets only: no `--data` (flag, `--set` or YAML) is a config error."""
+    rc, line = _one_line(capsys, ["gallery", "--out", tmp_path / "out"])
+    assert rc == 2 and "needs data (no default)" in line, line
+    rc, line = _one_line(capsys, ["gallery", "--set", "data=[]", "--out", tmp_path / "out"])
+    assert rc == 2 and "data: needs at least one dataset folder" in line, line
     assert not (tmp_path / "out").exists()
 
 
@@ -178,18 +187,14 @@ def test_flags_over_set_over_config_on_gallery_hv_demo_and_the_recipe(tmp_path):
     )
     assert parse(hv_demo, ["--config", cfg, "--set", "points=48", "--points", "20"]).points == 20
 
-    g = parse(gallery, [])
-    assert (g.out, g.tasks, g.source, g.seed, g.scale, g.data) == (
-        Path("docs/prompts"),
-        ["box_pickup", "cable_threading", "rope_pulling"],
-        "auto",
-        0,
-        2,
-        None,
-    )
-    cfg = _yaml(tmp_path, {"scale": 3, "tasks": ["rope_pulling"], "seed": 1}, "g.yaml")
-    g = parse(gallery, ["--config", cfg, "--set", "seed=5", "--set", "source=synthetic", "--scale", "1"])
-    assert (g.scale, g.tasks, g.seed, g.source) == (1, ["rope_pulling"], 5, "synthetic")
+    data = _dataset(tmp_path / "data")
+    g = parse(gallery, ["--data", data])
+    assert (g.data, g.out, g.tasks, g.scale) == ([data], Path("docs/prompts"), None, 2)
+    cfg = _yaml(tmp_path, {"scale": 3, "tasks": ["rope_pulling"], "data": [str(tmp_path / "nowhere")]}, "g.yaml")
+    g = parse(gallery, ["--config", cfg, "--set", "scale=5", "--set", "tasks=[box_pickup]", "--data", data])
+    assert (g.scale, g.tasks, g.data) == (5, ["box_pickup"], [data])
+    g = parse(gallery, ["--config", cfg, "--set", "scale=5", "--scale", "1", "--data", data])
+    assert (g.scale, g.tasks) == (1, ["rope_pulling"])
 
     recipe = {"model_name_or_path": "m", "dataset_dir": "d", "lora_rank": 4, "num_gpus": 8}
     cfg = _yaml(tmp_path, {"out": "r.yaml", "recipe": recipe}, "r.yaml")

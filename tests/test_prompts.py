@@ -546,38 +546,6 @@ def test_peek_text_round_trip():
     assert reason is not None and bad.paths == ()
 
 
-# ---------------------------------------------------------------- gallery (synthetic scenes: no SAPIEN)
-
-
-def test_gallery_writes_panels_with_parseable_targets(tmp_path):
-    import argparse
-    import re
-
-    from topovla_ms import gallery
-
-    parser = argparse.ArgumentParser()
-    gallery.add_arguments(parser)
-    args = parser.parse_args(["--out", str(tmp_path), "--source", "synthetic", "--scale", "1"])
-    assert gallery.run(args) == 0
-    names = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert names == sorted(
-        [f"{t}_{k}.png" for t in ("box_pickup", "cable_threading") for k in ("correction", "continuation", "peek")]
-        + ["rope_pulling_continuation.png", "rope_pulling_peek.png"]  # rope pulling has no h^v correction
-    )
-    panel = cv2.imread(str(tmp_path / "box_pickup_correction.png"))[..., ::-1]
-    right = panel[28:, panel.shape[1] // 2 + 2 :].astype(int)
-    left = panel[28:, : panel.shape[1] // 2 - 2].astype(int)
-    cyan = lambda im: ((im[..., 0] < 60) & (im[..., 1] > 190) & (im[..., 2] > 190)).sum()
-    assert cyan(right) > 50 and cyan(left) == 0  # the prompt is on the prompted half only
-    index = (tmp_path / "index.md").read_text()
-    targets = re.findall(r"Target: `(<wp>.*?</wp>)`", index)
-    assert len(targets) == 5 and all(
-        parse_waypoints(t)[1] is None and parse_waypoints(t)[0].shape[0] >= 2 for t in targets
-    )
-    peeks = re.findall(r"Target: `(TRAJECTORY:.*?)`", index)
-    assert len(peeks) == 3 and all(parse_peek(t)[1] is None for t in peeks)
-
-
 def test_episode_waypoints_follow_the_remaining_path():
     from topovla_ms.prompts import episode_waypoints
 
@@ -658,8 +626,8 @@ def test_question_texts_and_one_way_prompt_layering():
 
 
 def test_gallery_from_recorded_data_draws_the_stored_prompts(tmp_path):
-    """`--data`: the correction / continuation panels are recorded frames with their stored waypoints,
-    drawn by the training loader's function (pixel-identical to what the VLA is trained on)."""
+    """The correction / continuation panels are recorded frames with their stored waypoints, drawn by the
+    training loader's function (pixel-identical to what the VLA is trained on)."""
     import argparse
     import re
 
@@ -687,8 +655,55 @@ def test_gallery_from_recorded_data_draws_the_stored_prompts(tmp_path):
     got = cv2.imread(str(out / "box_pickup_correction.png"))[..., ::-1]
     assert np.array_equal(got[28:, 64 + 4 :], want) and np.array_equal(got[28:, :64], ep.rgb[0])
     index = (out / "index.md").read_text()
-    assert "recorded data" in index and rec.file in index
+    assert index.startswith("# Prompt gallery\n") and "## box_pickup (recorded data)" in index and rec.file in index
+    assert "No " not in index  # every kind is in the data
     (wp,) = [t for t in re.findall(r"Target: `(<wp>.*?</wp>)`", index)][:1]
     assert parse_waypoints(wp)[0].shape[0] == L
+    peeks = re.findall(r"Target: `(TRAJECTORY:.*?)`", index)
+    assert len(peeks) == 1 and parse_peek(peeks[0])[1] is None
     with pytest.raises(FileNotFoundError, match="no manifest"):
         gallery.data_panels([tmp_path / "nothing"])
+
+
+def _two_task_data(root):
+    """A dataset with every kind for one task and only nominal episodes (no object points) for another."""
+    from topovla_ms.data.format import DatasetWriter
+    from topovla_ms.data.synthetic import synthetic_episode
+
+    w = DatasetWriter(root, {"seed": 0})
+    eps = [("box_pickup", s, 6) for s in ("nominal", "correction", "continuation")] + [("rope_pulling", "nominal", 0)]
+    for i, (task, source, k) in enumerate(eps):
+        w.add(
+            synthetic_episode(12, seed=i, source=source, task=task, with_env_states=False, object_points=k),
+            index=i,
+        )
+    return root
+
+
+def test_gallery_defaults_to_the_tasks_in_the_data_and_says_which_kinds_are_missing(tmp_path, capsys):
+    from topovla_ms.cli import main
+
+    data = _two_task_data(tmp_path / "d")
+    out = tmp_path / "g"
+    assert main(["gallery", "--data", str(data), "--out", str(out), "--scale", "1"]) == 0
+    names = sorted(p.name for p in out.glob("*.png"))
+    assert names == [f"box_pickup_{k}.png" for k in ("continuation", "correction", "peek")]
+    index = (out / "index.md").read_text()
+    sections = index.split("\n## ")
+    assert [s.split("\n", 1)[0] for s in sections[1:]] == ["box_pickup (recorded data)", "rope_pulling (recorded data)"]
+    assert "No " not in sections[1]
+    for kind in ("correction", "continuation", "peek"):
+        assert f"No {kind} panel: the data holds no " in sections[2], kind
+    assert sections[2].count("of this task.") == 3
+
+    # a requested task the data does not hold: one line naming it, nothing written
+    capsys.readouterr()
+    out2 = tmp_path / "g2"
+    assert main(["gallery", "--data", str(data), "--out", str(out2), "--tasks", "cable_threading"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "tasks: no episode of ['cable_threading']" in err[0], err
+    assert "box_pickup" in err[0] and not out2.exists()
+    # a name that is no task at all is a config error at load
+    assert main(["gallery", "--data", str(data), "--out", str(out2), "--tasks", "box_pikcup"]) == 2
+    err = capsys.readouterr().err
+    assert "tasks: unknown task(s) ['box_pikcup']" in err and not out2.exists()

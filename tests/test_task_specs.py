@@ -60,6 +60,11 @@ def test_no_task_names_in_the_stage_modules():
         assert not compare.search(src), f"{mod}: {compare.search(src).group(0)}"
         assert not env_ids.search(src), f"{mod}: {env_ids.search(src).group(0)}"
         assert "TASK_DEFAULTS" not in src and 'mismatch_prob" in inspect' not in src
+    # the gallery draws whatever tasks its data holds: it names none, not even in text
+    src = (ROOT / "topovla_ms" / "gallery.py").read_text().lower()
+    for name in TASKS:
+        for spelling in (name, name.replace("_", " "), name.replace("_", "")):
+            assert spelling not in src, f"gallery.py names the task {spelling!r}"
 
 
 class _FakeBoxEnv:
