@@ -121,3 +121,32 @@ TINY_VLM = [
     "train.log_every=1",
     "train.plot=false",
 ]
+
+
+def save_random_vla(path, image_size: int) -> None:
+    """A randomly initialised tiny native VLA (seed 0) with unit state / 0.3 action statistics, saved through
+    the learners' own save path: the policy the closed-loop tests drive the Box Pickup env with."""
+    import torch
+
+    from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
+    from topovla_ms.learners.vla.modeling_native import NativeVLA
+    from topovla_ms.learners.vla.processor import NormStats, Processor
+    from topovla_ms.tasks import TopoBoxPickupEnv
+
+    torch.manual_seed(0)
+    cfg = NativeVLAConfig(
+        image_size=image_size,
+        encoder_channels=(16, 32),
+        dim=32,
+        heads=2,
+        context_depth=1,
+        expert_depth=1,
+        num_inference_steps=2,
+    )
+    NativeVLA(cfg).save_pretrained(path)
+    Processor(
+        image_size,
+        [TopoBoxPickupEnv.instruction],
+        state_stats=NormStats(torch.zeros(32), torch.ones(32)),
+        action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3)),
+    ).save_pretrained(path)

@@ -128,84 +128,47 @@ def test_export_failure_leaves_the_old_output_and_overwrite_swaps_at_the_end(tmp
 
 
 # ------------------------------------------------------------------------------ 3. train over a run
+# settings both tiny training runs share: a small encoder, tiny batches, no plots or progress bars, 1 thread
+_TINY_COMMON = (
+    "model.image_size=48",
+    "model.stem_stride=4",
+    "model.encoder_channels=[8, 16, 16]",
+    "model.dim=16",
+    "model.heads=2",
+    "train.batch_size=4",
+    "train.warmup_steps=1",
+    "train.plot=false",
+    "train.progress=false",
+    "train.num_threads=1",
+)
+
+
+def _run_args(data: Path, out: Path, steps: int, settings: tuple[str, ...]) -> list[str]:
+    args = ["--data", str(data), "--output", str(out), "--steps", str(steps)]
+    for kv in (*_TINY_COMMON, *settings):
+        args += ["--set", kv]
+    return args
+
+
 def _tiny_run(tmp_path: Path, data: Path, out: Path, steps: int = 6) -> list[str]:
-    return [
-        "--data",
-        str(data),
-        "--output",
-        str(out),
-        "--steps",
-        str(steps),
-        "--set",
-        "model.image_size=48",
-        "--set",
-        "model.stem_stride=4",
-        "--set",
-        "model.encoder_channels=[8, 16, 16]",
-        "--set",
-        "model.dim=16",
-        "--set",
-        "model.heads=2",
-        "--set",
-        "model.context_depth=1",
-        "--set",
-        "model.expert_depth=1",
-        "--set",
-        "train.batch_size=4",
-        "--set",
-        "train.warmup_steps=1",
-        "--set",
-        "train.save_every=3",
-        "--set",
-        "train.log_every=1",
-        "--set",
-        "train.plot=false",
-        "--set",
-        "train.progress=false",
-        "--set",
-        "train.num_threads=1",
-        "--set",
-        "data.stats_batches=1",
-    ]
+    return _run_args(
+        data,
+        out,
+        steps,
+        (
+            "model.context_depth=1",
+            "model.expert_depth=1",
+            "train.save_every=3",
+            "train.log_every=1",
+            "data.stats_batches=1",
+        ),
+    )
 
 
 def _tiny_vlm_run(data: Path, out: Path, steps: int = 2) -> list[str]:
-    return [
-        "--data",
-        str(data),
-        "--output",
-        str(out),
-        "--steps",
-        str(steps),
-        "--set",
-        "model.image_size=48",
-        "--set",
-        "model.stem_stride=4",
-        "--set",
-        "model.encoder_channels=[8, 16, 16]",
-        "--set",
-        "model.dim=16",
-        "--set",
-        "model.heads=2",
-        "--set",
-        "model.depth=1",
-        "--set",
-        "model.waypoint_depth=1",
-        "--set",
-        "train.batch_size=4",
-        "--set",
-        "train.warmup_steps=1",
-        "--set",
-        "train.save_every=0",
-        "--set",
-        "train.plot=false",
-        "--set",
-        "train.progress=false",
-        "--set",
-        "train.num_threads=1",
-        "--set",
-        "train.eval_every=0",
-    ]
+    return _run_args(
+        data, out, steps, ("model.depth=1", "model.waypoint_depth=1", "train.save_every=0", "train.eval_every=0")
+    )
 
 
 @pytest.mark.usefixtures("one_thread")

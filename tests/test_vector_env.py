@@ -15,34 +15,16 @@ IMAGE = 32
 
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
-    from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
-    from topovla_ms.learners.vla.modeling_native import NativeVLA
-    from topovla_ms.learners.vla.processor import NormStats, Processor
+    from _learner_synthetic import save_random_vla
+
+    from topovla_ms.learners.vla.processor import Processor
     from topovla_ms.learners.vlm.configuration_native import NativeVLMConfig
     from topovla_ms.learners.vlm.modeling_native import NativeVLM
     from topovla_ms.tasks import TopoBoxPickupEnv
 
     root = tmp_path_factory.mktemp("ckpts")
-    torch.manual_seed(0)
+    save_random_vla(root / "vla", IMAGE)
     instructions = [TopoBoxPickupEnv.instruction]
-    vla = NativeVLA(
-        NativeVLAConfig(
-            image_size=IMAGE,
-            encoder_channels=(16, 32),
-            dim=32,
-            heads=2,
-            context_depth=1,
-            expert_depth=1,
-            num_inference_steps=2,
-        )
-    )
-    vla.save_pretrained(root / "vla")
-    Processor(
-        IMAGE,
-        instructions,
-        state_stats=NormStats(torch.zeros(32), torch.ones(32)),
-        action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3)),
-    ).save_pretrained(root / "vla")
     vlm = NativeVLM(
         NativeVLMConfig(
             image_size=IMAGE, encoder_channels=(16, 32), dim=32, heads=2, depth=1, waypoint_depth=1, max_waypoints=4

@@ -26,30 +26,9 @@ class ZeroVLM:
 
 
 def _random_vla(path):
-    from topovla_ms.learners.vla.configuration_native import NativeVLAConfig
-    from topovla_ms.learners.vla.modeling_native import NativeVLA
-    from topovla_ms.learners.vla.processor import NormStats, Processor
-    from topovla_ms.tasks import TopoBoxPickupEnv
+    from _learner_synthetic import save_random_vla
 
-    torch.manual_seed(0)
-    vla = NativeVLA(
-        NativeVLAConfig(
-            image_size=IMAGE,
-            encoder_channels=(16, 32),
-            dim=32,
-            heads=2,
-            context_depth=1,
-            expert_depth=1,
-            num_inference_steps=2,
-        )
-    )
-    vla.save_pretrained(path)
-    Processor(
-        IMAGE,
-        [TopoBoxPickupEnv.instruction],
-        state_stats=NormStats(torch.zeros(32), torch.ones(32)),
-        action_stats=NormStats(torch.zeros(14), torch.full((14,), 0.3)),
-    ).save_pretrained(path)
+    save_random_vla(path, IMAGE)
     return path
 
 
