@@ -174,6 +174,7 @@ def track_tcp_trajectory(
     arm: int,
     poses: torch.Tensor,
     *,
+    gripper: torch.Tensor | None = None,
     settle_steps: int = 20,
     pos_tol: float = 0.01,
     rot_tol: float = 0.15,
@@ -182,7 +183,8 @@ def track_tcp_trajectory(
     stop: Callable[[dict], bool] | None = None,
 ) -> DriveResult:
     """Follow a time-parameterized TCP trajectory `poses [T, 7]` (one target per control step, e.g. FK
-    of `rrt.time_parameterize`), then settle on the last pose for up to `settle_steps`.
+    of `rrt.time_parameterize`), then settle on the last pose for up to `settle_steps`. `gripper [2]`:
+    the gripper commands to hold (default: each gripper as it is, :func:`gripper_commands`).
 
     Commanding the next pose at every step (not "go to waypoint k until within tolerance") keeps the
     executed arm close to the planned joint path: ManiSkill's IK starts each step from the current
@@ -194,7 +196,9 @@ def track_tcp_trajectory(
         raise ValueError("poses must be a non-empty finite [T, 7] tensor")
     ctrl = CartesianController(controller or CartesianControllerConfig(max_step=0.02, max_rot_step=0.1))
     hold = u.ee_poses()[0, 1 - arm].cpu().clone()
-    grip = gripper_commands(env)[0].cpu()
+    grip = (
+        gripper_commands(env)[0].cpu() if gripper is None else torch.as_tensor(gripper, dtype=torch.float32).reshape(2)
+    )
     path = [u.ee_poses()[0, arm, :3].cpu()]
     info, steps, terminated = None, 0, False
     for t in range(poses.shape[0] + settle_steps):

@@ -36,8 +36,14 @@ LINK_NAMES: tuple[str, ...] = (
 TCP_INDEX = LINK_NAMES.index("panda_hand_tcp")
 HAND_INDEX = LINK_NAMES.index("panda_hand")
 NUM_ARM_JOINTS = 7
-# ManiSkill's `rest` keyframe of the `panda` agent (arm joints only).
-REST_QPOS = (0.0, 0.39269908, 0.0, -1.96349541, 0.0, 2.35619449, 0.78539816)
+
+
+def panda_rest_qpos() -> tuple[float, ...]:
+    """ManiSkill's `rest` keyframe of the `panda` agent, arm joints only (read from the agent class, the
+    one definition the tasks' resets use too: `topovla_ms.tasks.scene.PANDA_REST_QPOS`)."""
+    from mani_skill.agents.robots.panda.panda import Panda
+
+    return tuple(float(x) for x in Panda.keyframes["rest"].qpos[:NUM_ARM_JOINTS])
 
 
 def panda_urdf_path() -> str:
@@ -281,7 +287,7 @@ class PandaKinematics:
 
     @property
     def rest_qpos(self) -> torch.Tensor:
-        return torch.tensor(REST_QPOS, dtype=self.dtype)
+        return torch.tensor(panda_rest_qpos(), dtype=self.dtype)
 
     def clamp(self, q: torch.Tensor) -> torch.Tensor:
         """Project onto the URDF joint limits (the sim's PD targets are clamped the same way)."""

@@ -25,6 +25,7 @@ import numpy as np
 import sapien
 import torch
 from mani_skill.agents.multi_agent import MultiAgent
+from mani_skill.agents.robots.panda.panda import Panda
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
@@ -58,10 +59,9 @@ ARM_CHAIN_LINKS: tuple[str, ...] = (
     "panda_hand_tcp",
 )
 
-# ManiSkill's Panda rest pose (gripper pointing down), the default start of every task.
-PANDA_REST_QPOS = np.array(
-    [0.0, np.pi / 8, 0, -np.pi * 5 / 8, 0, np.pi * 3 / 4, np.pi / 4, 0.04, 0.04], dtype=np.float32
-)
+# ManiSkill's Panda rest pose (gripper pointing down, fingers open), the default start of every task: read
+# from the agent's `rest` keyframe, the one definition (planning's `panda_rest_qpos` reads it too).
+PANDA_REST_QPOS = np.asarray(Panda.keyframes["rest"].qpos, dtype=np.float32)
 # IK seed for a gripper pointing forward (+x) with the fingers opening vertically; joint 1 is turned
 # toward the target per solve. Found by a grid search: the planar family with joint 6 below its limit.
 PANDA_FORWARD_SEED = np.array([0.0, -0.2, 0.0, -2.225, 0.0, 3.596, 2.356], dtype=np.float32)

@@ -40,9 +40,15 @@ def test_mismatched_box_pickup_state_is_corrected(box_env, tmp_path):
     _, info = env.reset(seed=5, options={"mismatch": True})
     assert A._hv(info) == 1  # right arm through the gate
     start = A.snapshot(env)
+    # Box Pickup's oracle closes both grippers from the first step; the fingers are still open at reset
+    grip = A.held_gripper_commands(env, None)
+    assert grip.tolist() == [-1.0, -1.0]
+    assert (env.unwrapped.robot_state()[0, [7, 16]] > 0.03).all()
     gen = torch.Generator().manual_seed(0)
-    seg = A.correct_signature(env, cfg, start, h_star=0, gen=gen)
+    seg = A.correct_signature(env, cfg, start, h_star=0, gen=gen, gripper=grip)
     assert seg is not None, "no candidate corrected h^v"
+    acts = torch.stack([a.reshape(-1) for a in seg.actions])
+    assert (acts[:, list(A.GRIPPER_DIMS)] == -1).all()  # the nominal data's gripper commands, held
     assert A._hv(env.unwrapped.evaluate()) == 1  # the search left the state untouched
     ep = A.record_segment(
         env,
@@ -136,6 +142,12 @@ def test_driver_output_loads(tmp_path):
     assert batch["rgb"].shape == (2, 96, 96, 3)
     assert set(batch["prompt_kind"].tolist()) <= {0, 1, 2}
     assert (batch["hv"] >= 0).all()
+
+
+def test_held_gripper_commands_follow_the_last_action():
+    a = torch.zeros(1, 14)
+    a[0, 6], a[0, 13] = -0.7, 0.2  # pi_base's continuous commands: closing left, opening right
+    assert A.held_gripper_commands(None, a).tolist() == [-1.0, 1.0]
 
 
 def test_config_validation(tmp_path):

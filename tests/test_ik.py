@@ -1,5 +1,6 @@
 """Kinematics and IK: FK/Jacobian agree with pytorch-kinematics and the simulator; IK respects limits."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -125,3 +126,12 @@ def test_fk_matches_simulator_tcp():
             assert dq > 1 - 1e-5
     finally:
         env.close()
+
+
+def test_one_rest_pose_for_the_resets_and_the_planner():
+    from topovla_ms.planning.kinematics import panda_rest_qpos
+    from topovla_ms.tasks.scene import PANDA_REST_QPOS
+
+    assert len(panda_rest_qpos()) == 7
+    np.testing.assert_array_equal(PANDA_REST_QPOS[:7], np.float32(panda_rest_qpos()))
+    assert PANDA_REST_QPOS[7:].tolist() == pytest.approx([0.04, 0.04])  # fingers open

@@ -104,3 +104,35 @@ def test_nominal_share_fixes_the_nominal_rows_of_every_batch(tmp_path):
     assert prompted[:6].sum() == 0 and prompted[6:].sum() > 0  # 6 nominal rows first, then Algorithm 1's
     with pytest.raises(ValueError, match="nominal_share"):
         check_data_section({"nominal_share": 1.5})
+
+
+def test_widened_stats_keep_the_checkpoint_where_the_data_fit(tmp_path):
+    from topovla_ms.learners.factory import make_config
+    from topovla_ms.learners.vla.processor import NormStats, Processor
+    from topovla_ms.train_vla import build_vla_data
+
+    a = NormStats(torch.tensor([0.0, 1.0]), torch.tensor([1.0, 0.0]))  # std floored to 1e-3
+    w = a.widened(NormStats(torch.tensor([5.0, 5.0]), torch.tensor([0.5, 2.0])))
+    assert w.mean.tolist() == [0.0, 1.0] and w.std.tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError, match="widen"):
+        a.widened(NormStats(torch.zeros(3), torch.ones(3)))
+
+    root = write_dataset(tmp_path / "d", episodes=6, T=12)
+    model_cfg = make_config("native_vla", dict(image_size=32, encoder_channels=[16, 32], dim=32, heads=2))
+    data = {"dirs": [str(root)], "draw_prompts": False, "stats_batches": 2}
+    _, own, _ = build_vla_data(model_cfg, data, batch_size=8, seed=0)
+    # a "checkpoint" whose action spread is the data's in the first half of the dims, ~0 in the rest
+    d = own.action_stats.dim
+    narrow = torch.cat([own.action_stats.std[: d // 2] * 4, torch.zeros(d - d // 2)])
+    ckpt = Processor(
+        own.image_size, own.instructions, own.tokenizer, own.state_stats, NormStats(own.action_stats.mean + 1, narrow)
+    )
+    ckpt.save_pretrained(tmp_path / "ckpt")
+    _, kept, _ = build_vla_data(model_cfg, data, batch_size=8, seed=0, processor_from=tmp_path / "ckpt")
+    _, wide, _ = build_vla_data(
+        model_cfg, data, batch_size=8, seed=0, processor_from=tmp_path / "ckpt", widen_stats=True
+    )
+    torch.testing.assert_close(kept.action_stats.std, ckpt.action_stats.std)
+    torch.testing.assert_close(wide.action_stats.mean, ckpt.action_stats.mean)  # the checkpoint's centre
+    torch.testing.assert_close(wide.action_stats.std[: d // 2], ckpt.action_stats.std[: d // 2])
+    assert (wide.action_stats.std[d // 2 :] > 1e-2).all()  # widened to the data where the checkpoint is narrower

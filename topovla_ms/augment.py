@@ -36,6 +36,7 @@ import torch
 from mani_skill.utils import gym_utils
 
 from topovla_ms.config import add_set_argument, load_config, to_dict
+from topovla_ms.data.loader import GRIPPER_DIMS
 
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
 
@@ -299,8 +300,19 @@ class Segment:
         return float((p[1:] - p[:-1]).norm(dim=-1).sum()) if p.shape[0] > 1 else 0.0
 
 
-def correct_signature(env, cfg: AugmentConfig, x_tilde: Snapshot, h_star: int, gen: torch.Generator) -> Segment | None:
-    """Plan + execute to each candidate; keep those ending in h*, without contact; shortest TCP path."""
+def correct_signature(
+    env,
+    cfg: AugmentConfig,
+    x_tilde: Snapshot,
+    h_star: int,
+    gen: torch.Generator,
+    gripper: torch.Tensor | None = None,
+) -> Segment | None:
+    """Plan + execute to each candidate; keep those ending in h*, without contact; shortest TCP path.
+
+    ``gripper [2]``: the gripper commands held while correcting (Algorithm 1 passes
+    :func:`held_gripper_commands`; default: each gripper as it is).
+    """
     from topovla_ms.planning.collision import CollisionChecker, CollisionConfig
     from topovla_ms.planning.controllers import track_tcp_trajectory
     from topovla_ms.planning.ik import IKConfig, solve_ik
@@ -344,7 +356,7 @@ def correct_signature(env, cfg: AugmentConfig, x_tilde: Snapshot, h_star: int, g
         traj = time_parameterize(plan.path, kin, control_freq=float(u.control_freq), speed=0.2, max_ee_step=0.012)
         poses = matrix_to_pose7(kin.tcp_pose(traj))
         res = track_tcp_trajectory(
-            env, arm, poses, pos_tol=0.02, rot_tol=0.3, on_step=record, stop=lambda info: bool(touched)
+            env, arm, poses, gripper=gripper, pos_tol=0.02, rot_tol=0.3, on_step=record, stop=lambda info: bool(touched)
         )
         if res.info is None or touched or not _hv_ok(res.info, h_star):
             continue
@@ -353,6 +365,17 @@ def correct_signature(env, cfg: AugmentConfig, x_tilde: Snapshot, h_star: int, g
             best = seg
     restore(env, x_tilde)
     return best
+
+
+def held_gripper_commands(env, last_action: torch.Tensor | None) -> torch.Tensor:
+    """`[2]` gripper commands a correction holds: pi_base's last ones, or before its first step the task
+    oracle's first ones -- never the fingers' current opening. A mismatched start is perturbed at reset,
+    before the fingers have moved, and "keep each gripper as it is" would record open-gripper commands
+    that the nominal data never contain (Box Pickup closes both grippers from the first step)."""
+    if last_action is None:
+        return _subgoal_tracker(env)[3][0].cpu()
+    g = torch.as_tensor(last_action).reshape(-1)[list(GRIPPER_DIMS)].cpu()
+    return torch.where(g < 0, -1.0, 1.0)
 
 
 def _subgoal_tracker(env):
@@ -524,9 +547,11 @@ def _run_instance(
     h_star = int(u.h_star)
     horizon = int(cfg.max_steps or gym_utils.find_max_episode_steps_value(env) or 200)
     n_corr = 0
+    last_action = None
     for t in range(horizon):
         if t % cfg.perturb_every == 0 and n_corr < cfg.max_corrections_per_episode:
             x_t = snapshot(env, oracle=base.oracle, chunk=base._chunk)
+            grip = held_gripper_commands(env, last_action)
             counts.perturbations += 1
             kept, info, _ = perturb_state(env, cfg, gen)
             if not kept:
@@ -535,7 +560,7 @@ def _run_instance(
                 counts.mismatches += 1
                 x_tilde = snapshot(env)
                 t0 = time.perf_counter()
-                seg = correct_signature(env, cfg, x_tilde, h_star, gen)
+                seg = correct_signature(env, cfg, x_tilde, h_star, gen, gripper=grip)
                 if seg is None:
                     counts.corrections_failed += 1
                 else:
@@ -583,7 +608,8 @@ def _run_instance(
                                 _add(writer, cep, meta)
             restore(env, x_t)
             base.oracle, base._chunk = copy.deepcopy(x_t.extras["oracle"]), list(x_t.extras["chunk"])
-        _, _, term, trunc, info = env.step(base.action(env))
+        last_action = base.action(env)
+        _, _, term, trunc, info = env.step(last_action)
         if bool(torch.as_tensor(term).any()) or bool(torch.as_tensor(info["success"]).any()) or base.done:
             break
 

@@ -59,8 +59,9 @@ class VLADataConfig:
     max_waypoints: int = 16  # waypoint slots per frame (zero-padded)
     prompts: Literal["ours", "peek", "none"] = "ours"  # ours: waypoint arrows; peek: PEEK masks + paths
     nominal_share: float | None = None  # fixed share of nominal rows per batch on D_train (`_nominal_mix`)
-    # a fine-tuned model keeps its checkpoint's normalisation statistics, or recomputes them on this data
-    stats: Literal["checkpoint", "data"] = "checkpoint"
+    # a fine-tuned model's normalisation statistics: its checkpoint's; recomputed on this data; or the
+    # checkpoint's widened to this data's spread where that is larger (`NormStats.widened`)
+    stats: Literal["checkpoint", "data", "widened"] = "checkpoint"
 
     def __post_init__(self) -> None:
         if self.prompts != "ours" and self.lerobot:
@@ -81,10 +82,16 @@ def _world_size() -> int:
 
 
 def build_vla_data(
-    model_cfg: Any, data: Mapping[str, Any], batch_size: int, seed: int, processor_from: Path | None = None
+    model_cfg: Any,
+    data: Mapping[str, Any],
+    batch_size: int,
+    seed: int,
+    processor_from: Path | None = None,
+    widen_stats: bool = False,
 ):
     """-> (sampler, processor, dataset description). Statistics come from ``processor_from`` (resume /
-    fine-tune) when given, else from ``data.stats_batches`` sampled batches. ``data``: a `VLADataConfig`
+    fine-tune) when given, else from ``data.stats_batches`` sampled batches; ``widen_stats`` widens
+    ``processor_from``'s to those batches' spread (`NormStats.widened`). ``data``: a `VLADataConfig`
     (or its plain mapping)."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
     from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, lerobot_frames
@@ -162,7 +169,11 @@ def build_vla_data(
         base = Processor.from_pretrained(processor_from)
         if base.image_size != size:
             raise ValueError(f"checkpoint processor image size {base.image_size} != model.image_size {size}")
-        processor = Processor(size, instructions, base.tokenizer, base.state_stats, base.action_stats)
+        state_stats, action_stats = base.state_stats, base.action_stats
+        if widen_stats:
+            data_state, data_action = Processor.compute_stats(sampler.sample() for _ in range(data.stats_batches))
+            state_stats, action_stats = state_stats.widened(data_state), action_stats.widened(data_action)
+        processor = Processor(size, instructions, base.tokenizer, state_stats, action_stats)
     else:
         n_stats = data.stats_batches
         state_stats, action_stats = Processor.compute_stats(sampler.sample() for _ in range(n_stats))
@@ -259,7 +270,7 @@ def train_vla(
     check_exists(data.dirs, "data.dirs", kind="dataset folder")
     check_exists(data.lerobot, "data.lerobot", kind="LeRobot folder")
     claim_output_dir(train_cfg.output_dir, resume=resume, overwrite=overwrite)
-    stats_from = None
+    stats_from, widen = None, False
     if init_from is not None:
         init_ckpt = resolve_checkpoint(init_from)
         # the checkpoint's architecture
@@ -267,6 +278,7 @@ def train_vla(
         # data.stats: data -> statistics of this run's data (D_train holds actions far outside D_nominal's
         # spread: Algorithm 1's corrections rotate the gripper, 10-45 nominal std devs; BENCHMARKS "VLA learning")
         stats_from = None if data.stats == "data" else init_ckpt
+        widen = data.stats == "widened"
     else:
         model_cfg = run.model
         if resume:
@@ -275,7 +287,7 @@ def train_vla(
         raise ValueError(f"train.batch_size {train_cfg.batch_size} not divisible by {_world_size()} ranks")
     rank = int(os.environ.get("RANK", "0"))
     sampler, processor, described = build_vla_data(
-        model_cfg, data, train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from
+        model_cfg, data, train_cfg.batch_size // _world_size(), train_cfg.seed + rank, stats_from, widen
     )
     import torch
 

@@ -56,6 +56,17 @@ class NormStats:
             raise ValueError("data contain NaN or inf; cannot compute normalisation statistics")
         return cls(x.mean(0).float(), x.std(0, unbiased=False).float())
 
+    def widened(self, other: NormStats) -> NormStats:
+        """These statistics with each dimension's spread widened to ``other``'s where that is larger.
+
+        A fine-tune on data that leaves the checkpoint's spread in a few dimensions (Algorithm 1's
+        corrections turn the wrist and open a gripper that D_nominal never moves) keeps the checkpoint's
+        normalisation everywhere else: there, the model's targets are the ones it was trained on.
+        """
+        if other.dim != self.dim:
+            raise ValueError(f"cannot widen {self.dim}-dim statistics with {other.dim}-dim ones")
+        return NormStats(self.mean.clone(), torch.maximum(self.std, other.std), self.min_std)
+
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
         return (x - self.mean.to(x.device)) / self.std.to(x.device)
