@@ -34,14 +34,15 @@ def main() -> None:
         policy.reset(env)
         u = env.unwrapped
         d0 = float(u.tip_to_goal()[0])
-        d_min, z_max, closes, last, info = d0, 0.0, 0, None, {}
-        for t in range(args.max_steps):
+        d_min, z_max, closes, last, info, steps = d0, 0.0, 0, None, {}, 0
+        while steps < args.max_steps:
             a = policy.action(env)
             closed = a.reshape(-1)[list(GRIPPER_DIMS)] < 0
             if last is not None:
                 closes += int((closed & ~last).sum())
             last = closed
             _, _, _, _, info = env.step(a)
+            steps += 1
             d_min = min(d_min, float(info["tip_to_goal"]))
             z_max = max(z_max, float(u.rope.tip()[0, 2]))
             if bool(info["success"]):
@@ -49,7 +50,7 @@ def main() -> None:
         row = dict(
             seed=seed,
             success=bool(info["success"]),
-            steps=t + 1,
+            steps=steps,
             tip_start=round(d0, 3),
             tip_min=round(d_min, 3),
             tip_end=round(float(info["tip_to_goal"]), 3),
