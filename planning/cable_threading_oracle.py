@@ -64,6 +64,29 @@ class CableThreadingOracle(ScriptedOracle):
         self._left_grasp = ee[:, 0, :3].clone()
         super().reset(env)
 
+    def start_subgoal(self, env) -> torch.Tensor:
+        """Where an oracle started from the current state picks up: ``align`` while the tip is in front of
+        the ring; once it has passed through the ring (a correction threaded it), ``left_pre``, or later
+        phases by the grippers: ``right_release`` once the left fingers hold the cable, ``right_retract``
+        once the right ones have let go. Every reset starts at ``align``.
+
+        Algorithm 1's continuation and the ground-truth continuation arrows reset an oracle after a
+        correction; starting such an oracle at ``align`` would pull the threaded cable back out.
+        """
+        u = env.unwrapped
+        k = {n: i for i, n in enumerate(self.subgoal_names)}
+        centre, axis, _ = self._frames(u)
+        rel = u.cable.link_positions()[:, -1] - centre
+        along = (rel * axis).sum(-1)
+        lateral = (rel - along[:, None] * axis).norm(dim=-1)
+        threaded = (along > 0) & (lateral < u.ring_config.radius - u.ring_config.tube_radius)
+        fingers = torch.stack([a.robot.get_qpos()[:, 7:9].mean(-1) for a in u.agent.agents], -1)  # [B, 2]
+        left_holds, right_open = fingers[:, 0] < 0.03, fingers[:, 1] >= 0.03
+        idx = torch.full_like(along, k["left_pre"], dtype=torch.long)
+        idx = torch.where(left_holds, k["right_release"], idx)
+        idx = torch.where(left_holds & right_open, k["right_retract"], idx)
+        return torch.where(threaded, idx, torch.zeros_like(idx))
+
     def _frames(self, u):
         centre = u.ring.pose.p
         axis = u.ring_axis()

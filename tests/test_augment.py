@@ -40,15 +40,16 @@ def test_mismatched_box_pickup_state_is_corrected(box_env, tmp_path):
     _, info = env.reset(seed=5, options={"mismatch": True})
     assert A._hv(info) == 1  # right arm through the gate
     start = A.snapshot(env)
-    # Box Pickup's oracle closes both grippers from the first step; the fingers are still open at reset
+    # the oracle's first commands: the left gripper closes at once; the right one, which must detour
+    # around its post, stays open until it is back in front of the gate -- though both fingers are open now
     grip = A.held_gripper_commands(env, None)
-    assert grip.tolist() == [-1.0, -1.0]
+    assert grip.tolist() == [-1.0, 1.0]
     assert (env.unwrapped.robot_state()[0, [7, 16]] > 0.03).all()
     gen = torch.Generator().manual_seed(0)
     seg = A.correct_signature(env, cfg, start, h_star=0, gen=gen, gripper=grip)
     assert seg is not None, "no candidate corrected h^v"
     acts = torch.stack([a.reshape(-1) for a in seg.actions])
-    assert (acts[:, list(A.GRIPPER_DIMS)] == -1).all()  # the nominal data's gripper commands, held
+    assert (acts[:, list(A.GRIPPER_DIMS)] == grip).all()  # held through the correction
     assert A._hv(env.unwrapped.evaluate()) == 1  # the search left the state untouched
     ep = A.record_segment(
         env,
@@ -172,6 +173,11 @@ def test_cable_threading_tip_pulled_back_is_threaded(tmp_path):
             env, seg, start, cfg, source="correction", h_star=1, goal_ok=lambda inf: A._hv_ok(inf, 1), episode_info={}
         )
         assert ep is not None and ep.hv[0] == 0 and ep.hv[-1] == 1 and ep.h_star == 1
+        # an oracle reset here picks up after threading (not at `align`, which would pull the tip back out)
+        tracker, idx, _, _ = A._subgoal_tracker(env)
+        assert tracker.subgoal_names[int(idx[0])] == "left_pre"
+        outcome, cseg = A.continue_task(env, cfg, A.BasePolicy(cfg, env, torch.Generator()), A.snapshot(env), 1)
+        assert outcome in ("base", "fallback") and (outcome == "base" or cseg.final_info is not None)
     finally:
         env.close()
 
