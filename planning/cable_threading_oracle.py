@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from .controllers import gripper_commands
 from .oracle import ScriptedOracle, register_oracle
 
 __all__ = ["CableThreadingOracle"]
@@ -80,8 +81,8 @@ class CableThreadingOracle(ScriptedOracle):
         along = (rel * axis).sum(-1)
         lateral = (rel - along[:, None] * axis).norm(dim=-1)
         threaded = (along > 0) & (lateral < u.ring_config.radius - u.ring_config.tube_radius)
-        fingers = torch.stack([a.robot.get_qpos()[:, 7:9].mean(-1) for a in u.agent.agents], -1)  # [B, 2]
-        left_holds, right_open = fingers[:, 0] < 0.03, fingers[:, 1] >= 0.03
+        grip = gripper_commands(env)  # [B, 2]: -1 where the fingers are closed (on the cable)
+        left_holds, right_open = grip[:, 0] < 0, grip[:, 1] > 0
         idx = torch.full_like(along, k["left_pre"], dtype=torch.long)
         idx = torch.where(left_holds, k["right_release"], idx)
         idx = torch.where(left_holds & right_open, k["right_retract"], idx)

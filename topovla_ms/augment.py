@@ -371,7 +371,8 @@ def held_gripper_commands(env, last_action: torch.Tensor | None) -> torch.Tensor
     """`[2]` gripper commands a correction holds: pi_base's last ones, or before its first step the task
     oracle's first ones -- never the fingers' current opening. A mismatched start is perturbed at reset,
     before the fingers have moved, and "keep each gripper as it is" would record open-gripper commands
-    that the nominal data never contain (Box Pickup closes both grippers from the first step)."""
+    where the oracle closes them (Box Pickup: the left gripper from the first step; only an arm detouring
+    around a post keeps its gripper open)."""
     if last_action is None:
         return _subgoal_tracker(env)[3][0].cpu()
     g = torch.as_tensor(last_action).reshape(-1)[list(GRIPPER_DIMS)].cpu()
