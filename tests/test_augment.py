@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from topovla_ms import augment as A
+from topovla_ms.planning.controllers import gripper_commands
 
 pytestmark = pytest.mark.sim
 
@@ -45,6 +46,7 @@ def test_mismatched_box_pickup_state_is_corrected(box_env, tmp_path):
     grip = A.held_gripper_commands(env, None)
     assert grip.tolist() == [-1.0, 1.0]
     assert (env.unwrapped.robot_state()[0, [7, 16]] > 0.03).all()
+    assert gripper_commands(env).tolist() == [[1.0, 1.0]]  # the fingers' own state: both open
     gen = torch.Generator().manual_seed(0)
     seg = A.correct_signature(env, cfg, start, h_star=0, gen=gen, gripper=grip)
     assert seg is not None, "no candidate corrected h^v"
@@ -166,6 +168,7 @@ def test_cable_threading_tip_pulled_back_is_threaded(tmp_path):
     try:
         _, info = env.reset(seed=3)
         assert A._hv(info) == 0  # the tip starts in front of the ring
+        assert gripper_commands(env).tolist() == [[1.0, -1.0]]  # the right fingers close on the cable
         start = A.snapshot(env)
         seg = A.correct_signature(env, cfg, start, h_star=1, gen=torch.Generator().manual_seed(0))
         assert seg is not None

@@ -44,7 +44,6 @@ from topovla_ms.config import add_set_argument
 HELDOUT_SEED = 500_000
 DATASET_KIND = "vlm_configurations"  # manifest config "kind" of a sample_configurations folder
 GRIPPER_DIMS = (6, 13)  # flattened [left(7), right(7)] action: gripper commands are never noised
-PANDA_OPEN_WIDTH = 0.08  # m, both finger joints at their 0.04 limit
 # how each Table II set drives the env from a reset before the frame is taken (SampleConfig.mode)
 MODES = ("random", "subgoal", "near_switch", "policy")
 # the extra held-out sets of the `eval_vlm.sets` section: their sampler defaults (overridable per set)
@@ -218,14 +217,6 @@ def _make_oracle(env):
     return make_oracle(env)
 
 
-def _hold_grippers(env: Any) -> torch.Tensor:
-    """Gripper commands `[1, 2]` that keep the current state: open (+1) where the Panda's fingers are
-    (nearly) fully open, closed (-1) otherwise (e.g. the cable held at a Cable Threading reset)."""
-    q = torch.as_tensor(env.unwrapped.robot_state()).reshape(1, -1)
-    fingers = torch.stack([q[:, 7:9].sum(-1), q[:, 16:18].sum(-1)], -1).cpu()  # [1, 2], 0.08 m when open
-    return torch.where(fingers > 0.9 * PANDA_OPEN_WIDTH, 1.0, -1.0)
-
-
 def sample_configurations(
     task: str,
     n: int,
@@ -259,6 +250,7 @@ def sample_configurations(
 
     from topovla_ms.data.format import DatasetWriter
     from topovla_ms.data.recorder import EpisodeRecorder, flatten_action
+    from topovla_ms.planning.controllers import gripper_commands
 
     if isinstance(image_size, int):
         image_size = (image_size, image_size)
@@ -336,7 +328,9 @@ def sample_configurations(
                     break
             for _ in range(0 if done else r):
                 a = torch.from_numpy(rng.uniform(-cfg.random_scale, cfg.random_scale, (1, 14))).float()
-                a[:, list(GRIPPER_DIMS)] = last[:, list(GRIPPER_DIMS)] if last is not None else _hold_grippers(env)
+                # keep the fingers as they are: the previous command, or at a reset the fingers' own state
+                hold = last[:, list(GRIPPER_DIMS)] if last is not None else gripper_commands(env).cpu()
+                a[:, list(GRIPPER_DIMS)] = hold
                 _, _, term, trunc, info = env.step(a)
                 last = a
                 if bool(torch.as_tensor(term).any() | torch.as_tensor(trunc).any()):
