@@ -170,6 +170,11 @@ class PandaIK:
 
     Used to place arms at task-specific start poses (e.g. a mismatched start through the rack); it runs
     once per reset, so a fixed number of iterations over the whole batch is cheap and deterministic.
+    It is a *placer*, not a search: one seed per env, the null-space posture pull choosing the elbow,
+    clamped to the limits each iteration (pytorch-kinematics supplies only FK and the Jacobian, not its
+    IK solver). Planning's multi-seed, feasibility-checked solver is
+    :func:`topovla_ms.planning.ik.solve_ik`; ``tasks/`` does not import the privileged side, and every
+    reset state (hence every reported run) depends on this placer's exact numbers.
     """
 
     def __init__(self, urdf_path: str, ee_link: str = "panda_hand_tcp", device: str | torch.device = "cpu"):
