@@ -147,6 +147,29 @@ def test_driver_output_loads(tmp_path):
     assert (batch["hv"] >= 0).all()
 
 
+def test_hold_rotation_correction_keeps_the_wrist(box_env, tmp_path):
+    """correction_rotation=hold: the corrected arm's TCP ends (and stays) at its starting orientation."""
+    from topovla_ms.planning.oracle import quat_angle
+
+    cfg = _cfg(tmp_path, num_candidates=1, correction_rotation="hold")
+    env = box_env
+    env.reset(seed=5, options={"mismatch": True})
+    start = A.snapshot(env)
+    q_start = env.unwrapped.ee_poses()[0, 1, 3:].cpu()
+    angles = []
+    seg = A.correct_signature(
+        env, cfg, start, h_star=0, gen=torch.Generator().manual_seed(0), gripper=A.held_gripper_commands(env, None)
+    )
+    assert seg is not None, "no orientation-holding candidate corrected h^v"
+    A.restore(env, start)
+    for a in seg.actions:
+        _, _, _, _, info = env.step(a.reshape(1, -1))
+        angles.append(float(quat_angle(env.unwrapped.ee_poses()[0, 1, 3:].cpu(), q_start)))
+    assert A._hv(info) == 0 and max(angles) < 0.2, max(angles)
+    with pytest.raises(ValueError, match="correction_rotation"):
+        A.AugmentConfig(correction_rotation="free")
+
+
 def test_held_gripper_commands_follow_the_last_action():
     a = torch.zeros(1, 14)
     a[0, 6], a[0, 13] = -0.7, 0.2  # pi_base's continuous commands: closing left, opening right

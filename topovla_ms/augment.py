@@ -39,6 +39,7 @@ from topovla_ms.config import add_set_argument, load_config, to_dict
 from topovla_ms.data.loader import GRIPPER_DIMS
 
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
+_KEY_DEFAULTS = {"correction_rotation": "planned"}  # in the dataset key only where not the default
 
 
 # Box Pickup correction queries take 7-300 iterations (median ~20) at ~60-90 iterations/s on a quiet
@@ -67,6 +68,10 @@ class AugmentConfig:
     num_random_candidates: int | None = None  # of those, random around the TCP (None: half); the rest task-informed
     candidate_std: float = 0.08  # m, spread of the random candidates around the active TCP
     collision_margin: float = 0.005
+    # "planned": track the planned joint path's TCP poses (the wrist turns as the path turns it; the goal
+    # orientation is the task's, TaskSpec.correction_orientation). "hold": keep the active arm's current TCP
+    # orientation, goal and path, so a correction turns the wrist no more than the nominal data does.
+    correction_rotation: str = "planned"
     # JTRRTConfig overrides. Default: bounded by iterations (~5 s quiet), not the clock, so that D_corr
     # depends on the seed only and not on the machine's load; the 60 s wall-clock limit is a safety net.
     rrt: dict[str, Any] = field(default_factory=dict)
@@ -91,6 +96,8 @@ class AugmentConfig:
             raise ValueError("episodes >= 0, perturb_every >= 1, num_candidates >= 1 and torch_threads >= 1 required")
         if self.active_arm not in (None, 0, 1):
             raise ValueError(f"active_arm must be 0, 1 or None, got {self.active_arm}")
+        if self.correction_rotation not in ("planned", "hold"):
+            raise ValueError(f"correction_rotation must be 'planned' or 'hold', got {self.correction_rotation!r}")
         from topovla_ms.config import check_fields
         from topovla_ms.planning.rrt import JTRRTConfig
 
@@ -325,7 +332,8 @@ def correct_signature(
     checker = CollisionChecker(kin, world, config=CollisionConfig(margin=cfg.collision_margin))
     q0 = u.agent.agents[arm].robot.get_qpos()[0, :7].cpu()
     best: Segment | None = None
-    quat = candidate_orientation(env, arm)
+    hold = cfg.correction_rotation == "hold"
+    quat = u.ee_poses()[0, arm, 3:].cpu().clone() if hold else candidate_orientation(env, arm)
     targets = candidate_targets(env, arm, cfg, gen)
     # Cheap screen before planning: a target with no collision-free IK solution (inside the rack or the
     # box, out of reach) would only burn the planner's time limit. The planner itself never uses these.
@@ -355,6 +363,8 @@ def correct_signature(
 
         traj = time_parameterize(plan.path, kin, control_freq=float(u.control_freq), speed=0.2, max_ee_step=0.012)
         poses = matrix_to_pose7(kin.tcp_pose(traj))
+        if hold:
+            poses[:, 3:] = quat.to(poses.dtype)
         res = track_tcp_trajectory(
             env, arm, poses, gripper=gripper, pos_tol=0.02, rot_tol=0.3, on_step=record, stop=lambda info: bool(touched)
         )
@@ -504,6 +514,9 @@ def run_augment(cfg: AugmentConfig, *, env_factory: Callable[[AugmentConfig], An
     from topovla_ms.data.format import DatasetWriter, atomic_write_json
 
     key = {k: v for k, v in to_dict(cfg).items() if k not in _NOT_IN_KEY}
+    for k, v in _KEY_DEFAULTS.items():  # folders written before the option existed keep their key
+        if key.get(k) == v:
+            key.pop(k)
     writer = DatasetWriter(cfg.out, key, resume=cfg.resume)
     prog_file = _progress_path(cfg.out)
     progress = _read_progress(prog_file) if cfg.resume else {"done": [], "instances": {}}

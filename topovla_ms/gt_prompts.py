@@ -47,6 +47,7 @@ class GTPromptConfig:
     rrt: dict[str, Any] = field(default_factory=dict)  # JTRRTConfig overrides, e.g. {"time_limit_s": 1.0}
     retry_after: int = 3  # policy updates before a failed plan is tried again (planning costs seconds)
     active_arm: int | None = None  # None: the task's (TaskSpec.active_arm)
+    correction_rotation: str = "planned"  # AugmentConfig.correction_rotation: match the data's
 
     def __post_init__(self) -> None:
         if self.num_candidates < 1:
@@ -84,6 +85,7 @@ class GroundTruthPrompter:
             num_candidates=self.config.num_candidates,
             rrt=dict(self.config.rrt),
             active_arm=self.arm,
+            correction_rotation=self.config.correction_rotation,
             progress=False,
         )
         self.waypoint_config = waypoint_config or WaypointConfig()
