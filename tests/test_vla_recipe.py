@@ -114,6 +114,9 @@ def test_widened_stats_keep_the_checkpoint_where_the_data_fit(tmp_path):
     a = NormStats(torch.tensor([0.0, 1.0]), torch.tensor([1.0, 0.0]))  # std floored to 1e-3
     w = a.widened(NormStats(torch.tensor([5.0, 5.0]), torch.tensor([0.5, 2.0])))
     assert w.mean.tolist() == [0.0, 1.0] and w.std.tolist() == [1.0, 2.0]
+    # only_constant: a dimension the checkpoint saw move keeps its spread even where the data's is wider
+    c = NormStats(torch.zeros(2), torch.tensor([0.1, 0.0])).widened(NormStats(torch.zeros(2), torch.ones(2)), True)
+    assert c.std.tolist() == pytest.approx([0.1, 1.0])
     with pytest.raises(ValueError, match="widen"):
         a.widened(NormStats(torch.zeros(3), torch.ones(3)))
 
@@ -136,3 +139,8 @@ def test_widened_stats_keep_the_checkpoint_where_the_data_fit(tmp_path):
     torch.testing.assert_close(wide.action_stats.mean, ckpt.action_stats.mean)  # the checkpoint's centre
     torch.testing.assert_close(wide.action_stats.std[: d // 2], ckpt.action_stats.std[: d // 2])
     assert (wide.action_stats.std[d // 2 :] > 1e-2).all()  # widened to the data where the checkpoint is narrower
+    _, const, _ = build_vla_data(
+        model_cfg, data, batch_size=8, seed=0, processor_from=tmp_path / "ckpt", widen_stats="constant"
+    )
+    torch.testing.assert_close(const.action_stats.std, wide.action_stats.std)  # here every narrow dim is constant
+    torch.testing.assert_close(const.state_stats.std, kept.state_stats.std)  # the state's spread fits the data

@@ -59,9 +59,10 @@ class VLADataConfig:
     max_waypoints: int = 16  # waypoint slots per frame (zero-padded)
     prompts: Literal["ours", "peek", "none"] = "ours"  # ours: waypoint arrows; peek: PEEK masks + paths
     nominal_share: float | None = None  # fixed share of nominal rows per batch on D_train (`_nominal_mix`)
-    # a fine-tuned model's normalisation statistics: its checkpoint's; recomputed on this data; or the
-    # checkpoint's widened to this data's spread where that is larger (`NormStats.widened`)
-    stats: Literal["checkpoint", "data", "widened"] = "checkpoint"
+    # a fine-tuned model's normalisation statistics: its checkpoint's; recomputed on this data; the
+    # checkpoint's widened to this data's spread where that is larger (`NormStats.widened`); or widened
+    # only where the checkpoint saw a dimension constant (widened_constant: a gripper pi_base never opened)
+    stats: Literal["checkpoint", "data", "widened", "widened_constant"] = "checkpoint"
 
     def __post_init__(self) -> None:
         if self.prompts != "ours" and self.lerobot:
@@ -87,11 +88,12 @@ def build_vla_data(
     batch_size: int,
     seed: int,
     processor_from: Path | None = None,
-    widen_stats: bool = False,
+    widen_stats: bool | Literal["constant"] = False,
 ):
     """-> (sampler, processor, dataset description). Statistics come from ``processor_from`` (resume /
     fine-tune) when given, else from ``data.stats_batches`` sampled batches; ``widen_stats`` widens
-    ``processor_from``'s to those batches' spread (`NormStats.widened`). ``data``: a `VLADataConfig`
+    ``processor_from``'s to those batches' spread (`NormStats.widened`; ``"constant"``: only where the checkpoint
+    saw a dimension constant). ``data``: a `VLADataConfig`
     (or its plain mapping)."""
     from topovla_ms.data.loader import LoaderConfig, build_replay_buffer
     from topovla_ms.learners.sources import MixedSampler, TensorDictSampler, lerobot_frames
@@ -172,7 +174,9 @@ def build_vla_data(
         state_stats, action_stats = base.state_stats, base.action_stats
         if widen_stats:
             data_state, data_action = Processor.compute_stats(sampler.sample() for _ in range(data.stats_batches))
-            state_stats, action_stats = state_stats.widened(data_state), action_stats.widened(data_action)
+            only = widen_stats == "constant"
+            state_stats = state_stats.widened(data_state, only_constant=only)
+            action_stats = action_stats.widened(data_action, only_constant=only)
         processor = Processor(size, instructions, base.tokenizer, state_stats, action_stats)
     else:
         n_stats = data.stats_batches
@@ -278,7 +282,7 @@ def train_vla(
         # data.stats: data -> statistics of this run's data (D_train holds actions far outside D_nominal's
         # spread: Algorithm 1's corrections rotate the gripper, 10-45 nominal std devs; BENCHMARKS "VLA learning")
         stats_from = None if data.stats == "data" else init_ckpt
-        widen = data.stats == "widened"
+        widen = {"widened": True, "widened_constant": "constant"}.get(data.stats, False)
     else:
         model_cfg = run.model
         if resume:

@@ -56,16 +56,22 @@ class NormStats:
             raise ValueError("data contain NaN or inf; cannot compute normalisation statistics")
         return cls(x.mean(0).float(), x.std(0, unbiased=False).float())
 
-    def widened(self, other: NormStats) -> NormStats:
+    def widened(self, other: NormStats, only_constant: bool = False) -> NormStats:
         """These statistics with each dimension's spread widened to ``other``'s where that is larger.
 
         A fine-tune on data that leaves the checkpoint's spread in a few dimensions (Algorithm 1's
         corrections turn the wrist and open a gripper that D_nominal never moves) keeps the checkpoint's
         normalisation everywhere else: there, the model's targets are the ones it was trained on.
+        ``only_constant`` widens just the dimensions the checkpoint saw constant (std at the floor): a
+        gripper D_nominal never opens is a target of ~2,000 under the floor, and one such dimension then
+        owns the whole (clipped) gradient. There the model predicted the mean, and still does.
         """
         if other.dim != self.dim:
             raise ValueError(f"cannot widen {self.dim}-dim statistics with {other.dim}-dim ones")
-        return NormStats(self.mean.clone(), torch.maximum(self.std, other.std), self.min_std)
+        wide = torch.maximum(self.std, other.std)
+        if only_constant:
+            wide = torch.where(self.std <= self.min_std * (1 + 1e-6), wide, self.std)
+        return NormStats(self.mean.clone(), wide, self.min_std)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
