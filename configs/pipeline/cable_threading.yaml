@@ -22,10 +22,17 @@ augment:
   max_steps: 120
   perturb_every: 15
   max_corrections_per_episode: 3
+  # Cable's recipe (issue 13, validation split, results/vla_learning/cable_hold_rotation/): corrections keep
+  # the TCP orientation, and D_train = D_nominal + D_corr, without D_cont. Every Cable continuation is the
+  # IK fallback, whose left-arm approach to the regrasp is 1.5-4 nominal std off the oracle's; ours-gt:
+  # planned + continuations 6/40, hold + continuations 10/40, hold without them 19/40 (pi_base 16/40).
+  # Box Pickup keeps both defaults (there, dropping D_cont lifts on 0/19). Continuations are still
+  # generated and stored (Algorithm 1 is unchanged); the training sections below leave them out.
+  correction_rotation: hold
 train_vlm:
   preset: configs/vlm/quickstart.yaml
   train: {steps: 1000, lr: 1.0e-3}
-  data: {balance: hv}
+  data: {balance: hv, sources: &dtrain [nominal, correction]}
   hv_configurations: {configurations: 300, image_size: 128, oracle_steps: 40}  # h^v = 1 only once threaded (mid-episode)
 eval_vlm:
   split: test
@@ -40,7 +47,7 @@ train_vla:                     # ours' VLA: pi_base fine-tuned on D_train, half 
   preset: *vla_recipe
   init: base
   train: {steps: 500, lr: 3.0e-4, warmup_steps: 50}
-  data: {nominal_share: 0.5}
+  data: {nominal_share: 0.5, sources: *dtrain}
 train_peek_vlm: &peek_vlm
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm
@@ -48,10 +55,15 @@ train_peek_vlm: &peek_vlm
 train_peek_vla:
   preset: *vla_recipe
   train: *vla_train
-train_peek_vlm_dtrain: *peek_vlm
+train_peek_vlm_dtrain:         # PEEK on the same D_train as ours
+  preset: configs/vlm/quickstart.yaml
+  policy: native_peek_vlm
+  train: {steps: 1000}
+  data: {sources: *dtrain}
 train_peek_vla_dtrain:
   preset: *vla_recipe
   train: *vla_train
+  data: {sources: *dtrain}
 evaluate:
   split: test
   methods: [base, peek, peek-train, ours, ours-noprompt, ours-gt, oracle]
@@ -59,4 +71,4 @@ evaluate:
   image_size: 128
   workers: 2
   videos: 2
-  gt_prompts: {num_candidates: 4}
+  gt_prompts: {num_candidates: 4, correction_rotation: hold}
