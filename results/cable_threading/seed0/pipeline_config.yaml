@@ -63,6 +63,7 @@ augment:
   max_steps: 120
   perturb_every: 15
   max_corrections_per_episode: 3
+  correction_rotation: hold
 train_vlm:
   policy: native_vlm
   model:
@@ -98,7 +99,9 @@ train_vlm:
     dirs: []
     val_dirs: []
     val_samples: 256
-    sources: null
+    sources:
+    - nominal
+    - correction
     success_only: true
     balance: hv
     real_labels: null
@@ -159,7 +162,9 @@ train_vla:
     dirs: []
     lerobot: []
     lerobot_share: null
-    sources: null
+    sources:
+    - nominal
+    - correction
     success_only: true
     draw_prompts: true
     stats_batches: 16
@@ -282,7 +287,9 @@ train_peek_vlm_dtrain:
     dirs: []
     val_dirs: []
     val_samples: 256
-    sources: null
+    sources:
+    - nominal
+    - correction
     success_only: true
     balance: null
     real_labels: null
@@ -324,7 +331,9 @@ train_peek_vla_dtrain:
     dirs: []
     lerobot: []
     lerobot_share: null
-    sources: null
+    sources:
+    - nominal
+    - correction
     success_only: true
     draw_prompts: true
     stats_batches: 16
@@ -345,3 +354,4 @@ evaluate:
   videos: 2
   gt_prompts:
     num_candidates: 4
+    correction_rotation: hold
