@@ -250,3 +250,45 @@ def test_cli_trains_the_peek_baseline_vla(tmp_path):
     assert main(["train-vla", "--data", str(data), "--output", str(tmp_path / "peek"), "--steps", "2"] + sets) == 0
     saved = json.loads((tmp_path / "peek" / "checkpoints" / "step_0000002" / "train_config.json").read_text())
     assert saved["data"]["prompts"] == "peek"
+
+
+def test_gripper_head_learns_a_command_the_statistics_saw_constant(tmp_path):
+    """The case behind `gripper_dims`: statistics in which a gripper never moves (std at the floor) and a
+    fine-tune whose data open it on some examples. As a class the command is learned, the loss stays
+    bounded (a flow target would be ~2,000), and the policy emits exact +-1 commands."""
+    data = synthetic_examples(4)
+    chunk = data["action_chunk"].clone()
+    chunk[..., 6] = -1.0  # the left gripper: closed ...
+    chunk[1:3, 4:, 6] = 1.0  # ... except that two examples open it mid-chunk
+    chunk[..., 13] = 1.0  # the right one always open
+    data["action_chunk"] = chunk
+    closed = data.clone()
+    closed["action_chunk"][..., 6] = -1.0
+    s, a = Processor.compute_stats([closed])  # the checkpoint's statistics: both grippers constant
+    assert a.std[6] <= a.min_std * (1 + 1e-6) and a.std[13] <= a.min_std * (1 + 1e-6)
+    proc = Processor(32, INSTRUCTIONS, state_stats=s, action_stats=a)
+    torch.manual_seed(0)
+    model = NativeVLA(tiny_config(gripper_dims=(6, 13)))
+    res = train(model, [data.expand(3, 4).reshape(-1)], quiet(tmp_path, steps=200), processor=proc)
+    assert max(res.losses) < 50, max(res.losses)
+    out = NativeVLAPolicy(model, proc).act(observation(data))
+    assert set(out[..., [6, 13]].unique().tolist()) <= {-1.0, 1.0}
+    valid = ~data["action_is_pad"]
+    assert torch.equal(out[..., 6][valid], chunk[..., 6][valid]), (out[..., 6], chunk[..., 6])
+    assert (out[..., 13] == 1.0).all()
+    # the other dims still come from the flow
+    err = (out - chunk).abs()[..., :6][valid].mean()
+    assert err < 0.2, err
+
+
+def test_gripper_dims_are_checked():
+    with pytest.raises(ValueError, match="gripper_dims"):
+        NativeVLAConfig(gripper_dims=(6, 6))
+    with pytest.raises(ValueError, match="gripper_dims"):
+        NativeVLAConfig(gripper_dims=(14,))
+    model = NativeVLA(tiny_config(gripper_dims=(6,)))
+    data = synthetic_examples(2)
+    batch = make_processor(data).preprocess(data)
+    batch.pop("action_raw")
+    with pytest.raises(KeyError, match="action_raw"):
+        model(batch)

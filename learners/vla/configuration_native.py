@@ -40,11 +40,26 @@ class NativeVLAConfig:
     time_beta_beta: float = 1.0
     time_min: float = 0.001
     num_inference_steps: int = 10  # Euler steps from noise to actions
+    # binary gripper commands (e.g. (6, 13) for [left(7), right(7)] with +1 open / -1 closed): these action
+    # dims leave the flow and get a classification head with its own BCE loss. A command D_nominal never
+    # changes has a std at the normalisation floor, so a correction that flips it is a flow target of
+    # ~2,000 whose error owns the (clipped) gradient; as a class it is a bounded loss (BENCHMARKS "VLA learning").
+    gripper_dims: tuple[int, ...] = ()
+    gripper_loss_weight: float = 1.0
     seed: int = 0  # noise seed of the inference wrapper (reset() restores it: reproducible rollouts)
     extra: dict[str, Any] = field(default_factory=dict)  # free-form notes carried into the checkpoint
 
     def __post_init__(self) -> None:
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
+        self.gripper_dims = tuple(int(d) for d in self.gripper_dims)
+        if len(set(self.gripper_dims)) != len(self.gripper_dims) or any(
+            not 0 <= d < self.action_dim for d in self.gripper_dims
+        ):
+            raise ValueError(
+                f"gripper_dims must be distinct action dims in [0, {self.action_dim}), got {self.gripper_dims}"
+            )
+        if self.gripper_loss_weight < 0:
+            raise ValueError(f"gripper_loss_weight must be >= 0, got {self.gripper_loss_weight}")
         if self.objective not in ("flow", "regression"):
             raise ValueError(f"objective must be 'flow' or 'regression', got {self.objective!r}")
         if self.dim % self.heads:

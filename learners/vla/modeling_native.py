@@ -60,6 +60,14 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
             self.action_time_mlp = nn.Sequential(nn.Linear(2 * c.dim, c.dim), nn.SiLU(), nn.Linear(c.dim, c.dim))
         self.expert = transformer_decoder(c.dim, c.expert_depth, c.heads, c.mlp_ratio, c.dropout)
         self.action_out = nn.Sequential(nn.LayerNorm(c.dim), nn.Linear(c.dim, c.action_dim))
+        if c.gripper_dims:  # open/closed logits of every chunk step, from the pooled context
+            self.gripper_head = nn.Sequential(
+                nn.LayerNorm(c.dim), nn.Linear(c.dim, c.dim), nn.GELU(),
+                nn.Linear(c.dim, c.chunk_size * len(c.gripper_dims)),
+            )  # fmt: skip
+            flow = torch.ones(c.action_dim)
+            flow[list(c.gripper_dims)] = 0.0
+            self.register_buffer("flow_dims", flow, persistent=False)  # 1 where the flow models the dim
 
     # ------------------------------------------------------------------------------------- pieces
     def encode_context(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,6 +91,13 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         time = sinusoidal_embedding(t, self.config.dim).to(x_t.dtype)[:, None].expand(-1, x_t.shape[1], -1)
         tokens = self.action_time_mlp(torch.cat([self.action_in(x_t), time], -1)) + self.action_pos
         return self.action_out(self.expert(tokens, ctx, memory_key_padding_mask=pad))
+
+    def gripper_logits(self, ctx: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+        """``[B, H_a, G]`` logits of "open" (raw command > 0) for the ``gripper_dims``, from the mean of the
+        unpadded context tokens."""
+        keep = (~pad).float()[..., None]
+        pooled = (ctx * keep).sum(1) / keep.sum(1).clamp_min(1.0)
+        return self.gripper_head(pooled).reshape(ctx.shape[0], self.config.chunk_size, -1)
 
     def _regress(self, ctx: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
         queries = self.action_pos.expand(ctx.shape[0], -1, -1)
@@ -111,8 +126,13 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
             else torch.ones(b, h, dtype=torch.bool, device=actions.device)
         )
         ctx, pad = self.encode_context(batch)
+        flow_dims = getattr(self, "flow_dims", None)
+        if flow_dims is not None:  # the gripper dims are a constant 0 channel of the flow
+            actions = actions * flow_dims
         if self.config.objective == "flow":
             noise = torch.randn_like(actions)
+            if flow_dims is not None:
+                noise = noise * flow_dims
             t = self.sample_time(b, actions.device)
             x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
             target = noise - actions
@@ -120,10 +140,27 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         else:
             target = actions
             pred = self._regress(ctx, pad)
-        err = (pred.float() - target.float()).pow(2).mean(-1)  # [B, H_a]
+        sq = (pred.float() - target.float()).pow(2)
+        if flow_dims is None:
+            err = sq.mean(-1)  # [B, H_a]
+        else:
+            err = (sq * flow_dims).sum(-1) / flow_dims.sum()
         w = valid.float()
         loss = (err * w).sum() / w.sum().clamp_min(1.0)
-        return {"loss": loss, "mse": loss.detach()}
+        out = {"loss": loss, "mse": loss.detach()}
+        if flow_dims is not None:
+            if "action_raw" not in batch:
+                raise KeyError(
+                    "gripper_dims needs the raw action chunk ('action_raw') in the batch (Processor.preprocess)"
+                )
+            label = (batch["action_raw"][..., list(self.config.gripper_dims)] > 0).float()
+            bce = nn.functional.binary_cross_entropy_with_logits(
+                self.gripper_logits(ctx, pad).float(), label, reduction="none"
+            ).mean(-1)
+            bce = (bce * w).sum() / w.sum().clamp_min(1.0)
+            out["loss"] = loss + self.config.gripper_loss_weight * bce
+            out["gripper_bce"] = bce.detach()
+        return out
 
     # ---------------------------------------------------------------------------------- inference
     @torch.no_grad()
@@ -134,10 +171,25 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
     ) -> torch.Tensor:
-        """Normalised action chunk ``[B, H_a, A]`` (flow: Euler from t=1 noise to t=0)."""
+        """Normalised action chunk ``[B, H_a, A]`` (flow: Euler from t=1 noise to t=0); with
+        ``gripper_dims`` those dims are 0 here: `sample` also returns their logits."""
+        return self.sample(batch, noise, generator, num_steps)[0]
+
+    @torch.no_grad()
+    def sample(
+        self,
+        batch: Mapping[str, torch.Tensor],
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        num_steps: int | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(normalised chunk [B, H_a, A], gripper "open" logits [B, H_a, G] or None)``."""
         ctx, pad = self.encode_context(batch)
+        logits = self.gripper_logits(ctx, pad).float() if self.config.gripper_dims else None
+        flow_dims = getattr(self, "flow_dims", None)
         if self.config.objective == "regression":
-            return self._regress(ctx, pad).float()
+            x = self._regress(ctx, pad).float()
+            return (x if flow_dims is None else x * flow_dims), logits
         b = ctx.shape[0]
         shape = (b, self.config.chunk_size, self.config.action_dim)
         if noise is None:
@@ -147,11 +199,14 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
             raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
         steps = int(num_steps or self.config.num_inference_steps)
         x = noise.to(ctx.dtype)
+        if flow_dims is not None:
+            x = x * flow_dims
         dt = -1.0 / steps
         for i in range(steps):
             t = torch.full((b,), 1.0 + i * dt, device=ctx.device)
-            x = x + dt * self.predict_velocity(x, t, ctx, pad)
-        return x.float()
+            v = self.predict_velocity(x, t, ctx, pad)
+            x = x + dt * (v if flow_dims is None else v * flow_dims)
+        return x.float(), logits
 
 
 class NativeVLAPolicy:
@@ -178,8 +233,12 @@ class NativeVLAPolicy:
             raise ValueError(f"state must have {self.model.config.state_dim} dims, got {obs.state.shape[1]}")
         inputs = self.processor.preprocess_observation(obs.rgb, obs.state, obs.instruction, self.device)
         noise = torch.randn((obs.batch_size, self.chunk_size, self.model.config.action_dim), generator=self._generator)
-        chunk = self.model.sample_actions(inputs, noise=noise.to(self.device))
-        return self.processor.unnormalize_actions(chunk).cpu()
+        chunk, logits = self.model.sample(inputs, noise=noise.to(self.device))
+        actions = self.processor.unnormalize_actions(chunk)
+        if logits is not None:  # the binary commands: +1 open, -1 closed
+            dims = list(self.model.config.gripper_dims)
+            actions[..., dims] = torch.where(logits > 0, 1.0, -1.0).to(actions.dtype)
+        return actions.cpu()
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> NativeVLAPolicy:

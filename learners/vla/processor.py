@@ -177,6 +177,7 @@ class Processor:
                 self.action_stats.normalize(batch["action_chunk"].to(device).float()), "action_chunk"
             )
             out["action_is_pad"] = batch["action_is_pad"].to(device).bool()
+            out["action_raw"] = batch["action_chunk"].to(device).float()  # binary gripper labels (NativeVLA)
         for key in (
             "hv",
             "hv_valid",
