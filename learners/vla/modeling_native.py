@@ -60,14 +60,16 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
             self.action_time_mlp = nn.Sequential(nn.Linear(2 * c.dim, c.dim), nn.SiLU(), nn.Linear(c.dim, c.dim))
         self.expert = transformer_decoder(c.dim, c.expert_depth, c.heads, c.mlp_ratio, c.dropout)
         self.action_out = nn.Sequential(nn.LayerNorm(c.dim), nn.Linear(c.dim, c.action_dim))
+        flow = None
+        if c.gripper_dims:
+            flow = torch.ones(c.action_dim)
+            flow[list(c.gripper_dims)] = 0.0
+        self.register_buffer("flow_dims", flow, persistent=False)  # 1 where the flow models the dim; None: all
         if c.gripper_dims:  # open/closed logits of every chunk step, from the pooled context
             self.gripper_head = nn.Sequential(
                 nn.LayerNorm(c.dim), nn.Linear(c.dim, c.dim), nn.GELU(),
                 nn.Linear(c.dim, c.chunk_size * len(c.gripper_dims)),
             )  # fmt: skip
-            flow = torch.ones(c.action_dim)
-            flow[list(c.gripper_dims)] = 0.0
-            self.register_buffer("flow_dims", flow, persistent=False)  # 1 where the flow models the dim
 
     # ------------------------------------------------------------------------------------- pieces
     def encode_context(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,7 +128,7 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
             else torch.ones(b, h, dtype=torch.bool, device=actions.device)
         )
         ctx, pad = self.encode_context(batch)
-        flow_dims = getattr(self, "flow_dims", None)
+        flow_dims = self.flow_dims
         if flow_dims is not None:  # the gripper dims are a constant 0 channel of the flow
             actions = actions * flow_dims
         if self.config.objective == "flow":
@@ -186,7 +188,7 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         """``(normalised chunk [B, H_a, A], gripper "open" logits [B, H_a, G] or None)``."""
         ctx, pad = self.encode_context(batch)
         logits = self.gripper_logits(ctx, pad).float() if self.config.gripper_dims else None
-        flow_dims = getattr(self, "flow_dims", None)
+        flow_dims = self.flow_dims
         if self.config.objective == "regression":
             x = self._regress(ctx, pad).float()
             return (x if flow_dims is None else x * flow_dims), logits

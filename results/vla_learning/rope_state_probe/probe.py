@@ -112,6 +112,10 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-only", action="store_true", help="load OUT/probe.pt instead of training")
     a = p.parse_args()
+    if not a.collect and (a.data is None or not any(a.data.glob("ep_*.h5"))):
+        p.error(f"--data must be a dataset folder with ep_*.h5 episodes (got {a.data}), or pass --collect N")
+    if a.eval_only and not (a.out / "probe.pt").is_file():
+        p.error(f"--eval-only needs {a.out / 'probe.pt'} from an earlier run")
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)
     points = not a.no_points
