@@ -236,12 +236,29 @@ def _model_config(model: nn.Module) -> dict[str, Any] | None:
     return cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None
 
 
+def _config_defaults(model: nn.Module) -> dict[str, Any]:
+    """The model config class's defaults (empty if it has none or cannot be built without arguments)."""
+    import dataclasses
+
+    cfg = getattr(model, "config", None)
+    if cfg is None or not dataclasses.is_dataclass(cfg):
+        return {}
+    try:
+        return to_dict(type(cfg)())
+    except TypeError:
+        return {}
+
+
 def _check_same_config(model: nn.Module, ckpt: Path) -> None:
-    """A checkpoint whose saved model config differs from the model being trained is a clear error."""
+    """A checkpoint whose saved model config differs from the model being trained is a clear error.
+
+    A field the checkpoint's config lacks counts as that field's default: checkpoints saved before a
+    field was added (with a default that keeps the old behaviour) still initialise a model that keeps it.
+    """
     own = _model_config(model)
     if own is None:
         return
-    saved = read_config(ckpt)
+    saved = {**_config_defaults(model), **read_config(ckpt)}
     diff = sorted(k for k in set(own) | set(saved) if k != "extra" and own.get(k) != saved.get(k))
     if diff:
         details = ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs config {own.get(k)!r}" for k in diff[:6])

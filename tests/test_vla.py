@@ -148,6 +148,23 @@ def test_checkpoint_round_trip_gives_identical_chunks(tmp_path):
     assert saved["train"]["steps"] == 3
 
 
+def test_checkpoints_from_before_a_config_field_still_initialise(tmp_path):
+    """A checkpoint saved before `gripper_dims` existed initialises a model left at the field's default."""
+    data = synthetic_examples(4)
+    model = NativeVLA(tiny_config())
+    model.save_pretrained(tmp_path / "ck")
+    make_processor(data).save_pretrained(tmp_path / "ck")
+    cfg = json.loads((tmp_path / "ck" / "config.json").read_text())
+    for key in ("gripper_dims", "gripper_loss_weight"):
+        del cfg[key]
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(cfg))
+    fresh = NativeVLA(tiny_config())
+    load_model_weights(fresh, tmp_path / "ck")
+    assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), model.state_dict().values()))
+    with pytest.raises(ValueError, match="gripper_dims: checkpoint"):
+        load_model_weights(NativeVLA(tiny_config(gripper_dims=(1,))), tmp_path / "ck")
+
+
 def test_bad_checkpoints_are_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_policy(tmp_path / "nowhere")
