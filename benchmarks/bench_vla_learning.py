@@ -100,6 +100,9 @@ def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
         max_steps=args.max_steps,
     )
     seeds = [args.seed + i for i in range(args.trials)]
+    import torch
+
+    torch.set_num_threads(cfg.torch_threads)  # as the evaluator's workers: 2 threads beside other jobs ran ~15x slower
     runner = _Runner(cfg)
     rows = []
     variants = ["ema", "raw"] if args.raw else ["ema"]
