@@ -9,14 +9,15 @@ jobs: 2                        # independent stages (the VLM and VLA trainings) 
 
 collect:                       # D_nominal: oracle demonstrations from nominal starts (h^v_0 = h* = 0)
   preset: configs/collect/quickstart.yaml
-  episodes: 12
+  episodes: 24                 # pi_base: 72 % of nominal starts from 24 demos, 58 % from 12 (BENCHMARKS)
   image_size: [128, 128]
   domain_randomization: false
   env_kwargs: {mismatch_prob: 0.0}
 
-train_base:                    # pi_base: the VLA fine-tuned on D_nominal only
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 300}
+train_base:                    # pi_base: the VLA trained on D_nominal only
+  # THE VLA RECIPE of every VLA training below (anchor &vla_recipe), as in configs/pipeline/*.yaml
+  preset: &vla_recipe configs/vla/cpu.yaml
+  train: &vla_train {steps: 1000}
 
 augment:                       # Algorithm 1 with pi_base: D_corr and D_cont
   episodes: 4
@@ -44,9 +45,11 @@ eval_vlm:                      # Table II: f_hv accuracy on unseen simulator-lab
   image_size: 128
   seed: 500000
 
-train_vla:                     # the final VLA on D_train with prompts drawn, initialised like pi_base
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 300}
+train_vla:                     # ours' VLA: pi_base fine-tuned on D_train with prompts drawn, half of every batch nominal
+  preset: *vla_recipe
+  init: base
+  train: {steps: 300, lr: 3.0e-4, warmup_steps: 30}
+  data: {nominal_share: 0.5}
 
 train_peek_vlm:                # PEEK's VLM (paths + masking points) on D_nominal
   preset: configs/vlm/quickstart.yaml
@@ -54,8 +57,8 @@ train_peek_vlm:                # PEEK's VLM (paths + masking points) on D_nomina
   train: {steps: 300}
 
 train_peek_vla:                # PEEK's VLA on D_nominal in PEEK's masked, path-drawn representation
-  preset: configs/vla/quickstart.yaml
-  train: {steps: 300}
+  preset: *vla_recipe
+  train: *vla_train
 
 evaluate:                      # same seeds for every method; half the starts mismatched (h^v_0 = 1)
   methods: [base, peek, ours]
