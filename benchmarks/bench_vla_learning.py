@@ -85,6 +85,7 @@ def train_phase(args: argparse.Namespace, out: Path) -> None:
 def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
     """Every checkpoint (and variant) on the same seeds, in one process that keeps its env between them;
     each trial is appended to ``eval/<variant>_step<N>.jsonl`` as it ends, so a re-run resumes."""
+    import torch
     from tqdm import tqdm
 
     from topovla_ms.evaluate import EvalConfig, MethodSpec, _Runner
@@ -100,8 +101,6 @@ def eval_phase(args: argparse.Namespace, out: Path) -> list[dict]:
         max_steps=args.max_steps,
     )
     seeds = [args.seed + i for i in range(args.trials)]
-    import torch
-
     torch.set_num_threads(cfg.torch_threads)  # as the evaluator's workers: 2 threads beside other jobs ran ~15x slower
     runner = _Runner(cfg)
     rows = []
