@@ -8,12 +8,12 @@ seed: 0
 jobs: 2
 collect:
   preset: configs/collect/rope_pulling.yaml
-  episodes: 20
+  episodes: 40                 # 40 demonstrations, 3,000 steps: the best measured Rope pi_base (issue 13)
   image_size: [128, 128]
 train_base:
   # THE VLA RECIPE of every VLA training below (anchor &vla_recipe): change it here only.
   preset: &vla_recipe configs/vla/cpu.yaml   # issue 13's recipe (BENCHMARKS "VLA learning")
-  train: &vla_train {steps: 2000}
+  train: &vla_train {steps: 3000}   # results/vla_learning/rope_cpu40: 4/50 on val
 augment:                       # perturbations never change h^v here, so D_corr / D_cont stay empty
   episodes: 4
   seed: 10000
