@@ -40,11 +40,15 @@ def _write_seed(root, task, k, successes: dict[str, int], split="test", mismatch
     write_report(trials, root / task / f"seed{k}", meta=meta)
 
 
-def _table2(root, task, k, correct: int, class1_correct: int):
+EXTENDED = "extended recipe: D_train + simulator-labelled configurations"
+PAPER = "paper recipe: D_train only"
+
+
+def _table2(root, task, k, correct: int, class1_correct: int, label=EXTENDED, name="table2.json"):
     table = {
         "split": "test",
         "task": task,
-        "label": "extended recipe: D_train + simulator-labelled configurations",
+        "label": label,
         "sets": {
             "reset": {
                 "hv": {
@@ -61,7 +65,7 @@ def _table2(root, task, k, correct: int, class1_correct: int):
             },
         },
     }
-    (root / task / f"seed{k}" / "table2.json").write_text(json.dumps(table))
+    (root / task / f"seed{k}" / name).write_text(json.dumps(table))
 
 
 @pytest.fixture
@@ -95,9 +99,30 @@ def test_tables_mean_spread_and_pooled_wilson(results):
     mm = data["box_pickup"]["mismatched_success"]["ours"]
     assert mm["per_seed"] == [0.2, 0.4, 0.6] and data["box_pickup"]["correction"]["ours"]["pooled"]["k"] == 15
     # Table II per set and per class, split and recipe stated
-    t2 = data["box_pickup"]["table2"]
+    t2 = data["box_pickup"]["table2"][EXTENDED]
     assert t2["reset"]["all"]["per_seed"] == [0.75, 0.8, 0.85] and t2["reset"]["h^v = 1"]["pooled"]["k"] == 18
-    assert "Table II." in md and "near the post" in md and "test split, extended recipe" in md
+    assert "Table II." in md and "near the post" in md and "Box Pickup: test split" in md and EXTENDED in md
+
+
+def test_table_two_keeps_each_vlm_recipe_apart(results):
+    # the paper's recipe (D_train only) next to the pipeline's extended one, on two of the three seeds
+    for k in range(2):
+        _table2(results, "box_pickup", k, correct=10, class1_correct=1, label=PAPER, name="table2_paper.json")
+    md, data = compose(results)
+    paper = data["box_pickup"]["table2"][PAPER]["reset"]
+    assert paper["all"]["per_seed"] == [0.5, 0.5] and paper["h^v = 1"]["pooled"] == {
+        "k": 2,
+        "n": 20,
+        "ci95": list(wilson_interval(2, 20)),
+    }
+    assert data["box_pickup"]["table2"][EXTENDED]["reset"]["all"]["seeds"] == 3  # untouched by the other file
+    rows = [line for line in md.splitlines() if line.startswith("| Box Pickup |")]
+    assert any("| paper recipe | reset states | 50 ± 0 [" in r and "2x20" in r for r in rows)
+    assert any("| extended recipe | reset states | 80 ± 5 [" in r for r in rows)
+    assert PAPER in md and EXTENDED in md
+    (results / "box_pickup" / "seed0" / "table2_paper.json").write_text('{"split": "test"}')
+    with pytest.raises(ValueError, match="not a Table II file"):
+        collect(results)
 
 
 def test_tables_refuse_mixed_splits_and_bad_files(results, tmp_path):

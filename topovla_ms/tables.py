@@ -1,10 +1,12 @@
 """`topovla tables results/`: Tables I and II in the paper's layout from committed result files.
 
 Reads `results/<task>/seed<k>/results.json` (and checks `trials.csv` beside it) for Table I and the
-mismatched-start table, and `results/<task>/seed<k>/table2.json` (the pipeline's `eval_vlm` output) for
-Table II. A cell is the mean over pipeline seeds, the spread (sample standard deviation over seeds, `±`),
-and the 95% Wilson interval of all seeds' trials pooled, with the counts: `47 ± 5 [41, 53] 3x50`. All
-pipeline seeds of a task must be on the same split and the same evaluation seeds; the split is printed.
+mismatched-start table, and `results/<task>/seed<k>/table2*.json` for Table II: `table2.json` is the
+pipeline's `eval_vlm` output, `table2_<name>.json` the same stage for another VLM recipe of that run (e.g.
+`table2_paper.json`, the VLM trained on D_train only); rows are grouped by the recipe each file states.
+A cell is the mean over pipeline seeds, the spread (sample standard deviation over seeds, `±`), and the 95%
+Wilson interval of all seeds' trials pooled, with the counts: `47 ± 5 [41, 53] 3x50`. All pipeline seeds of
+a task must be on the same split and the same evaluation seeds; the split is printed.
 Simulator-free: only the small files are needed.
 """
 
@@ -120,9 +122,8 @@ def collect(root: str | Path) -> dict:
             "success": {},
             "mismatched_success": {},
             "correction": {},
-            "table2": {},
+            "table2": {},  # recipe label -> set -> column -> Cell
             "table2_split": None,
-            "table2_label": None,
         }
         for k, seed_dir in _seed_dirs(task_dir):
             data = _load_results(seed_dir)
@@ -147,21 +148,34 @@ def collect(root: str | Path) -> dict:
                 if mm:
                     entry["mismatched_success"].setdefault(method, Cell()).add(sum(t["success"] for t in mm), len(mm))
                     entry["correction"].setdefault(method, Cell()).add(sum(t["reached_h_star"] for t in mm), len(mm))
-            t2 = seed_dir / "table2.json"
-            if t2.is_file():
-                table = json.loads(t2.read_text())
-                if entry["table2_split"] not in (None, table.get("split")):
-                    raise ValueError(f"{task}: Table II files on different splits")
-                entry["table2_split"], entry["table2_label"] = table.get("split"), table.get("label")
-                for name, r in table["sets"].items():
-                    row = entry["table2"].setdefault(name, {})
-                    row.setdefault("all", Cell()).add(r["hv"]["correct"], r["hv"]["n"])
-                    for c, pc in r["hv"]["per_class"].items():
-                        row.setdefault(f"h^v = {c}", Cell()).add(pc["correct"], pc["n"])
+            for t2 in sorted(seed_dir.glob("table2*.json")):
+                _add_table2(entry, task, t2)
         order = list(METHOD_LABELS)
         entry["methods"].sort(key=lambda m: order.index(m) if m in order else len(order))
         out[task] = entry
     return out
+
+
+def _add_table2(entry: dict, task: str, path: Path) -> None:
+    try:
+        table = json.loads(path.read_text())
+        label, sets = table.get("label") or "unlabelled recipe", table["sets"]
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path} is not a Table II file written by topovla eval-vlm: {e}") from e
+    if entry["table2_split"] not in (None, table.get("split")):
+        raise ValueError(f"{task}: Table II files on different splits ({path})")
+    entry["table2_split"] = table.get("split")
+    recipe = entry["table2"].setdefault(label, {})
+    for name, r in sets.items():
+        row = recipe.setdefault(name, {})
+        row.setdefault("all", Cell()).add(r["hv"]["correct"], r["hv"]["n"])
+        for c, pc in r["hv"]["per_class"].items():
+            row.setdefault(f"h^v = {c}", Cell()).add(pc["correct"], pc["n"])
+
+
+def _recipe_name(label: str) -> str:
+    """The table cell for a recipe label: its name before the colon ("paper recipe", "extended recipe")."""
+    return label.split(":", 1)[0]
 
 
 def _splits_line(data: dict, key: str = "split") -> str:
@@ -222,33 +236,35 @@ def table_mismatched(data: dict) -> str:
 
 
 def table_two(data: dict) -> str:
-    """Table II: VLM h^v accuracy (%), rows = task x held-out set, columns = all / per true class."""
+    """Table II: VLM h^v accuracy (%), rows = task x VLM recipe x held-out set, columns = all / per true class."""
     from topovla_ms.vlm_eval import SET_LABELS
 
     tasks = [t for t, e in data.items() if e["table2"]]
     if not tasks:
         return ""
-    classes = sorted(
-        {c for t in tasks for row in data[t]["table2"].values() for c in row if c != "all"},
-        key=lambda c: int(c.split("=")[1]),
-    )
+    rows = [
+        (t, label, name, row) for t in tasks for label, sets in data[t]["table2"].items() for name, row in sets.items()
+    ]
+    classes = sorted({c for *_, row in rows for c in row if c != "all"}, key=lambda c: int(c.split("=")[1]))
+    labels = list(dict.fromkeys(label for _, label, *_ in rows))
     lines = [
         "**Table II. VLM h^v accuracy (%) on held-out sets: mean ± sd over pipeline seeds [pooled 95% Wilson CI] "
         "seeds x frames**",
         "",
-        "; ".join(f"{TASK_LABELS.get(t, t)}: {data[t]['table2_split']} split, {data[t]['table2_label']}" for t in tasks)
+        "; ".join(f"{TASK_LABELS.get(t, t)}: {data[t]['table2_split']} split" for t in tasks)
+        + ". Recipes: "
+        + "; ".join(labels)
         + ".",
         "",
-        "| Task | Set | all | " + " | ".join(classes) + " |",
-        "|---|---|---|" + "---|" * len(classes),
+        "| Task | VLM recipe | Set | all | " + " | ".join(classes) + " |",
+        "|---|---|---|---|" + "---|" * len(classes),
     ]
-    for t in tasks:
-        for name, row in data[t]["table2"].items():
-            lines.append(
-                f"| {TASK_LABELS.get(t, t)} | {SET_LABELS.get(name, name)} | {row['all'].text()} | "
-                + " | ".join(row.get(c, Cell()).text() for c in classes)
-                + " |"
-            )
+    for t, label, name, row in rows:
+        lines.append(
+            f"| {TASK_LABELS.get(t, t)} | {_recipe_name(label)} | {SET_LABELS.get(name, name)} | {row['all'].text()} | "
+            + " | ".join(row.get(c, Cell()).text() for c in classes)
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -261,7 +277,10 @@ def compose(root: str | Path) -> tuple[str, dict]:
             k: (
                 {m: c.to_dict() for m, c in v.items()}
                 if k in ("success", "mismatched_success", "correction")
-                else {s: {c: cell.to_dict() for c, cell in row.items()} for s, row in v.items()}
+                else {
+                    label: {s: {c: cell.to_dict() for c, cell in row.items()} for s, row in sets.items()}
+                    for label, sets in v.items()
+                }
                 if k == "table2"
                 else v
             )
