@@ -16,19 +16,8 @@ import re
 import sys
 from pathlib import Path
 
-STAGES = (
-    "collect",
-    "train_base",
-    "augment",
-    "train_vlm",
-    "eval_vlm",
-    "train_vla",
-    "train_peek_vlm",
-    "train_peek_vla",
-    "train_peek_vlm_dtrain",
-    "train_peek_vla_dtrain",
-    "evaluate",
-)
+from topovla_ms.pipeline import STAGE_NAMES as STAGES
+
 SHORT = {"train_peek_vlm_dtrain": "peek_vlm_dt", "train_peek_vla_dtrain": "peek_vla_dt"}
 
 
