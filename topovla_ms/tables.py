@@ -159,18 +159,22 @@ def collect(root: str | Path) -> dict:
 def _add_table2(entry: dict, task: str, path: Path) -> None:
     try:
         table = json.loads(path.read_text())
-        label, sets = table.get("label") or "unlabelled recipe", table["sets"]
+        label = table.get("label") or "unlabelled recipe"
+        counts = {
+            name: [("all", r["hv"]["correct"], r["hv"]["n"])]
+            + [(f"h^v = {c}", pc["correct"], pc["n"]) for c, pc in r["hv"]["per_class"].items()]
+            for name, r in table["sets"].items()
+        }
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"{path} is not a Table II file written by topovla eval-vlm: {e}") from e
     if entry["table2_split"] not in (None, table.get("split")):
         raise ValueError(f"{task}: Table II files on different splits ({path})")
     entry["table2_split"] = table.get("split")
     recipe = entry["table2"].setdefault(label, {})
-    for name, r in sets.items():
+    for name, cols in counts.items():  # parsed whole first: a corrupt file adds nothing
         row = recipe.setdefault(name, {})
-        row.setdefault("all", Cell()).add(r["hv"]["correct"], r["hv"]["n"])
-        for c, pc in r["hv"]["per_class"].items():
-            row.setdefault(f"h^v = {c}", Cell()).add(pc["correct"], pc["n"])
+        for col, k, n in cols:
+            row.setdefault(col, Cell()).add(k, n)
 
 
 def _recipe_name(label: str) -> str:
