@@ -8,7 +8,7 @@ import pytest
 
 from topovla_ms import splits
 from topovla_ms.report import TrialResult, wilson_interval, write_report
-from topovla_ms.tables import collect, compose
+from topovla_ms.tables import collect, compose, write_readme
 
 # successes out of 10 per pipeline seed (0, 1, 2); Box Pickup: seeds 0..9, the even ones mismatched
 BOX = {"base": [2, 3, 4], "ours": [6, 7, 8]}
@@ -155,3 +155,38 @@ def test_tables_command(results, tmp_path, capsys):
     assert "Table I." in printed and "Table II." in printed
     assert (tmp_path / "t.md").read_text() == printed
     assert json.loads((tmp_path / "t.json").read_text())["box_pickup"]["split"] == "test"
+
+
+def test_paper_reference_columns_and_readme_block(results, tmp_path):
+    from topovla_ms.cli import main
+    from topovla_ms.tables import README_BEGIN, README_END
+
+    md, _ = compose(results)
+    # the paper's numbers stand beside ours on the same metric, pi0 / pi0.5; none for our extra methods
+    assert "| Method | Rope Pulling | paper (pi0 / pi0.5) | Box Pickup | paper (pi0 / pi0.5) |" in md
+    assert next(r for r in md.splitlines() if r.startswith("| Ours |")).endswith("| 84 / 82 |")
+    assert "| extended recipe | reset states |" in md and md.count("| 92 / 92 |") == 1  # reset states only
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n\n{README_BEGIN}\nstale numbers\n{README_END}\n\nafter\n")
+    assert main(["tables", str(results), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith("# title\n\nbefore\n\n") and text.endswith("\n\nafter\n") and "stale" not in text
+    assert md in text
+    readme.write_text("no block here\n")
+    with pytest.raises(ValueError, match="no '<!-- topovla tables: begin"):
+        write_readme(readme, md)
+    assert main(["tables", str(results), "--readme", str(readme)]) == 2  # named in one line, nothing written
+    assert readme.read_text() == "no block here\n"
+
+
+def test_readme_tables_are_the_committed_results():
+    """README's reported tables are `topovla tables results/` of the committed files, not a hand copy."""
+    from pathlib import Path
+
+    from topovla_ms.tables import README_BEGIN, README_END, readme_block
+
+    repo = Path(__file__).resolve().parents[1]
+    text = (repo / "README.md").read_text()
+    i, j = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+    md, _ = compose(repo / "results")
+    assert text[i:j] == readme_block(md), "README is stale: run `topovla tables results/ --readme README.md`"

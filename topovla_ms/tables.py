@@ -26,6 +26,23 @@ from topovla_ms.report import METHOD_LABELS, TASK_LABELS, wilson_interval
 TASK_ORDER = ("rope_pulling", "cable_threading", "box_pickup")  # the paper's column order
 SEED_DIR = re.compile(r"^seed(\d+)$")
 
+# The paper's numbers beside ours, as the reference on the same metric: (pi0, pi0.5) backbones.
+# Table I, task success (%); the paper does not say which data its PEEK VLA was trained on, so its PEEK
+# figure stands beside both of our PEEK rows.
+PAPER_TABLE_ONE = {
+    "rope_pulling": {"base": (70, 52), "peek": (54, 50), "peek-train": (54, 50), "ours": (66, 64)},
+    "cable_threading": {"base": (49, 47), "peek": (13, 20), "peek-train": (13, 20), "ours": (71, 77)},
+    "box_pickup": {"base": (31, 45), "peek": (57, 66), "peek-train": (57, 66), "ours": (84, 82)},
+}
+# Table II: h^v accuracy (%) on "100 randomly sampled unseen configurations per task", our reset-state set.
+PAPER_TABLE_TWO = {"cable_threading": {"reset": (74, 76)}, "box_pickup": {"reset": (92, 92)}}
+README_BEGIN = "<!-- topovla tables: begin (written by `topovla tables results/ --readme README.md`) -->"
+README_END = "<!-- topovla tables: end -->"
+
+
+def _paper(ref: tuple[int, int] | None) -> str:
+    return f"{ref[0]} / {ref[1]}" if ref else "-"
+
 
 @dataclass
 class Cell:
@@ -206,11 +223,13 @@ def table_one(data: dict) -> str:
         "",
         _splits_line(data),
         "",
-        "| Method | " + " | ".join(TASK_LABELS.get(t, t) for t in tasks) + " |",
-        "|---|" + "---|" * len(tasks),
+        "| Method | " + " | ".join(f"{TASK_LABELS.get(t, t)} | paper (pi0 / pi0.5)" for t in tasks) + " |",
+        "|---|" + "---|---|" * len(tasks),
     ]
     for m in methods:
-        cells = [data[t]["success"].get(m, Cell()).text() for t in tasks]
+        cells = []
+        for t in tasks:
+            cells += [data[t]["success"].get(m, Cell()).text(), _paper(PAPER_TABLE_ONE.get(t, {}).get(m))]
         lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -260,14 +279,14 @@ def table_two(data: dict) -> str:
         + "; ".join(labels)
         + ".",
         "",
-        "| Task | VLM recipe | Set | all | " + " | ".join(classes) + " |",
-        "|---|---|---|---|" + "---|" * len(classes),
+        "| Task | VLM recipe | Set | all | " + " | ".join(classes) + " | paper, 100 unseen (pi0 / pi0.5) |",
+        "|---|---|---|---|" + "---|" * len(classes) + "---|",
     ]
     for t, label, name, row in rows:
         lines.append(
             f"| {TASK_LABELS.get(t, t)} | {_recipe_name(label)} | {SET_LABELS.get(name, name)} | {row['all'].text()} | "
             + " | ".join(row.get(c, Cell()).text() for c in classes)
-            + " |"
+            + f" | {_paper(PAPER_TABLE_TWO.get(t, {}).get(name))} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -295,6 +314,21 @@ def compose(root: str | Path) -> tuple[str, dict]:
     return md, as_json
 
 
+def readme_block(md: str) -> str:
+    """The README's tables section as `--readme` writes it: the composed tables between two markers."""
+    return f"{README_BEGIN}\n\n{md}\n{README_END}"
+
+
+def write_readme(path: str | Path, md: str) -> None:
+    """Replace the marked block of `path` with `md`, so the README's numbers are the results files' numbers."""
+    path = Path(path)
+    text = path.read_text()
+    i, j = text.find(README_BEGIN), text.find(README_END)
+    if i < 0 or j < i:
+        raise ValueError(f"{path} has no '{README_BEGIN}' ... '{README_END}' block to write the tables into")
+    path.write_text(text[:i] + readme_block(md) + text[j + len(README_END) :])
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # the one command without --config / --set: the tables have no settings, only where to read and write
     p.epilog = (
@@ -304,6 +338,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("root", nargs="?", default="results", help="results folder: <task>/seed<k>/ (default: %(default)s)")
     p.add_argument("--json", help="also write the numbers as JSON to this file")
     p.add_argument("--out", help="also write the markdown to this file")
+    p.add_argument("--readme", help="also write the markdown into this file's marked tables block (README.md)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -313,4 +348,6 @@ def run(args: argparse.Namespace) -> int:
         Path(args.out).write_text(md)
     if args.json:
         Path(args.json).write_text(json.dumps(as_json, indent=2, default=lambda x: None))
+    if args.readme:
+        write_readme(args.readme, md)
     return 0
