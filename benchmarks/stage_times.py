@@ -4,8 +4,9 @@
 
 Reads every ``results/<task>/seed<k>/timings.json`` (each stage's own run time, from its cache marker, so a
 run resumed across sessions still reports every stage) and ``results.json`` beside it (the evaluation's trial
-count), and prints one markdown row per run: minutes per stage, the sum over stages, and the evaluation's
-seconds per trial. The sum is CPU-side stage time, not wall time: with ``jobs: 2`` independent stages overlap,
+count), and prints one markdown row per run: minutes per stage, the sum over stages, the wall time of the
+pipeline call that finished the run (``total``; marked "resumed" when that call found some stages cached,
+so it is not the whole run's wall time), and the evaluation's seconds per trial. The sum is CPU-side stage time, not wall time: with ``jobs: 2`` independent stages overlap,
 and runs that shared the machine with other jobs are slower; BENCHMARKS says which runs ran on a quiet machine.
 """
 
@@ -26,8 +27,8 @@ def rows(root: Path) -> list[str]:
     if not files:
         raise SystemExit(f"{root} holds no <task>/seed<k>/timings.json")
     out = [
-        "| task | seed | " + " | ".join(SHORT.get(s, s) for s in STAGES) + " | sum (min) | evaluate s / trial |",
-        "| --- | --- |" + " --- |" * (len(STAGES) + 2),
+        "| task | seed | " + " | ".join(SHORT.get(s, s) for s in STAGES) + " | sum (min) | last call wall (min) | evaluate s / trial |",
+        "| --- | --- |" + " --- |" * (len(STAGES) + 3),
     ]
     for f in files:
         t = json.loads(f.read_text())
@@ -38,7 +39,9 @@ def rows(root: Path) -> list[str]:
         per_trial = f"{60 * mins[-1] / n:.1f}" if n and mins[-1] else "-"
         seed = re.sub(r"^seed", "", f.parent.name)
         cells = " | ".join("-" if m is None else f"{m:.1f}" for m in mins)
-        out.append(f"| {f.parent.parent.name} | {seed} | {cells} | {total:.0f} | {per_trial} |")
+        resumed = any(not t[s].get("ran_in_this_call", True) for s in STAGES if s in t)
+        wall = f"{t['total'] / 60:.0f}" + (" (resumed)" if resumed else "") if "total" in t else "-"
+        out.append(f"| {f.parent.parent.name} | {seed} | {cells} | {total:.0f} | {wall} | {per_trial} |")
     return out
 
 
