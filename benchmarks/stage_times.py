@@ -6,8 +6,9 @@ Reads every ``results/<task>/seed<k>/timings.json`` (each stage's own run time, 
 run resumed across sessions still reports every stage) and ``results.json`` beside it (the evaluation's trial
 count), and prints one markdown row per run: minutes per stage, the sum over stages, the wall time of the
 pipeline call that finished the run (``total``; marked "resumed" when that call found some stages cached,
-so it is not the whole run's wall time), and the evaluation's seconds per trial. The sum is CPU-side stage time, not wall time: with ``jobs: 2`` independent stages overlap,
-and runs that shared the machine with other jobs are slower; BENCHMARKS says which runs ran on a quiet machine.
+so it is not the whole run's wall time), and the evaluation's seconds per trial. The sum is CPU-side stage
+time, not wall time: with ``jobs: 2`` independent stages overlap, and runs that shared the machine with other
+jobs are slower; BENCHMARKS says which runs ran on a quiet machine.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ def rows(root: Path) -> list[str]:
     if not files:
         raise SystemExit(f"{root} holds no <task>/seed<k>/timings.json")
     out = [
-        "| task | seed | " + " | ".join(SHORT.get(s, s) for s in STAGES) + " | sum (min) | last call wall (min) | evaluate s / trial |",
+        "| task | seed | "
+        + " | ".join(SHORT.get(s, s) for s in STAGES)
+        + " | sum (min) | last call wall (min) | evaluate s / trial |",
         "| --- | --- |" + " --- |" * (len(STAGES) + 3),
     ]
     for f in files:
