@@ -431,3 +431,12 @@ def test_cli_takes_config_and_set_and_flags_override_them(tmp_path):
         ev.config_from_args(p.parse_args(base + ["--config", str(yml)]))
     with pytest.raises(FileNotFoundError):
         ev.config_from_args(p.parse_args(base + ["--config", str(tmp_path / "missing.yaml")]))
+    # the first seed follows the split given on the command line (it was the val block's, then refused)
+    cfg = ev.config_from_args(p.parse_args(base + ["--split", "test"]))
+    assert (cfg.split, cfg.seed) == ("test", 2_000_000)
+    yml.write_text("split: test\n")
+    cfg = ev.config_from_args(p.parse_args(base + ["--config", str(yml), "--trials", "2"]))
+    assert (cfg.split, cfg.seed, cfg.trials) == ("test", 2_000_000, 2)
+    assert ev.config_from_args(p.parse_args(base + ["--split", "test", "--seed", "2000010"])).seed == 2_000_010
+    with pytest.raises(ValueError, match="needs seeds in"):  # a val seed on the test split is still refused
+        ev.config_from_args(p.parse_args(base + ["--split", "test", "--seed", "100000"]))

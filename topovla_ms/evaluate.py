@@ -768,7 +768,7 @@ def parse_method(text: str) -> MethodSpec:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """`--config` (YAML), then `--set KEY=VALUE`, then the flags that were given (`config.load_config`)."""
-    from topovla_ms.config import load_config, to_dict
+    from topovla_ms.config import load_config, parse_overrides
 
     flags = {
         "task": args.task,
@@ -784,9 +784,11 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         "videos": args.videos,
         "domain_randomization": args.domain_randomization,
     }
-    cfg = load_config(EvalConfig, getattr(args, "config", None), list(getattr(args, "overrides", [])))
     given = {k: v for k, v in flags.items() if v is not None}
-    return load_config(EvalConfig, {**to_dict(cfg), **given}) if given else cfg
+    # one build, flags as the last overrides: defaults that depend on other fields (the first seed on
+    # the split) are filled from the final values, not from a first build's (`--split test` alone)
+    overrides = {**parse_overrides(list(getattr(args, "overrides", []))), **given}
+    return load_config(EvalConfig, getattr(args, "config", None), overrides)
 
 
 def run(args: argparse.Namespace) -> int:
