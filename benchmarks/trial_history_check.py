@@ -1,0 +1,55 @@
+"""Does a trial depend on the episodes its env ran before? (docs/evaluation.md, "Parallelism and reproducibility")
+
+    python benchmarks/trial_history_check.py --task rope_pulling --seeds 2000008 2000010 2000015 \
+        --between 2000020 2000022 2000001 [--enhanced-determinism]
+
+Runs the scripted oracle (no learned model, no images) on `--seeds` in one env, then on `--between`, then on
+`--seeds` again in reverse order (so each follows another episode than the first time) with a freshly
+built oracle over the same env, and prints each seed's episode length both
+times. Equal lengths: the env's reset fully determines a trial. `--enhanced-determinism` turns on PhysX's
+flag of that name (`PhysxSceneConfig.enable_enhanced_determinism`) in the env's scene config.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from topovla_ms import evaluate as E
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="rope_pulling")
+    p.add_argument("--seeds", type=int, nargs="+", default=[2000008, 2000010, 2000015])
+    p.add_argument("--between", type=int, nargs="+", default=[2000020, 2000022, 2000001])
+    p.add_argument("--enhanced-determinism", action="store_true")
+    a = p.parse_args()
+    env_kwargs = (
+        {"sim_config": {"scene_config": {"enable_enhanced_determinism": True}}} if a.enhanced_determinism else {}
+    )
+    first = min(a.seeds + a.between)
+    cfg = E.EvalConfig(task=a.task, split="test", seed=first, trials=1, videos=0, workers=1, env_kwargs=env_kwargs)
+    torch.set_num_threads(cfg.torch_threads)
+    runner = E._Runner(cfg)
+    oracle = E.MethodSpec("oracle")
+
+    def length(seed: int) -> int:
+        return int(runner.run(oracle, [seed], [], None)[0]["length"])
+
+    before = {s: length(s) for s in a.seeds}
+    for s in a.between:
+        length(s)
+    runner.methods.clear()  # a new oracle object: what is left is the env's own state
+    after = {s: length(s) for s in reversed(a.seeds)}  # reversed: each seed follows another episode
+    print(f"| task | enhanced determinism | seed | length, first | length, after {len(a.between)} more episodes |")
+    print("| --- | --- | --- | --- | --- |")
+    for s in a.seeds:
+        flag = "on" if a.enhanced_determinism else "off"
+        print(f"| {a.task} | {flag} | {s} | {before[s]} | {after[s]}{'' if after[s] == before[s] else ' (differs)'} |")
+    runner.close()
+
+
+if __name__ == "__main__":
+    main()
