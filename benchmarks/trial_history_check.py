@@ -48,6 +48,25 @@ def main() -> None:
     for s in a.seeds:
         flag = "on" if a.enhanced_determinism else "off"
         print(f"| {a.task} | {flag} | {s} | {before[s]} | {after[s]}{'' if after[s] == before[s] else ' (differs)'} |")
+    # what outlives reset(): the robots' joint drive targets, read right after resetting to the first seed
+    # following two different episodes (the simulator state itself is compared too)
+    targets = []
+    for prev in a.between[:2]:
+        length(prev)
+        u = runner.env.unwrapped
+        runner.env.reset(seed=a.seeds[0])
+        agents = getattr(u.agent, "agents", [u.agent])
+        snap = {"state": u.get_state().clone()}
+        for ag in agents:
+            for j in ag.robot.get_active_joints():
+                snap[f"{ag.uid}/{j.name}"] = j.drive_target.clone()
+        targets.append(snap)
+    x, y = targets
+    print(f"\nAfter reset(seed={a.seeds[0]}) following seed {a.between[0]} vs seed {a.between[1]}:")
+    print("| what | max abs difference |")
+    print("| --- | --- |")
+    for k in x:
+        print(f"| {k} | {float((x[k].float() - y[k].float()).abs().max()):.4g} |")
     runner.close()
 
 
