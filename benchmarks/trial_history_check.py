@@ -57,9 +57,9 @@ def main() -> None:
         runner.env.reset(seed=a.seeds[0])
         agents = getattr(u.agent, "agents", [u.agent])
         snap = {"state": u.get_state().clone()}
-        for ag in agents:
+        for i, ag in enumerate(agents):  # the index: both arms may share a uid
             for j in ag.robot.get_active_joints():
-                snap[f"{ag.uid}/{j.name}"] = j.drive_target.clone()
+                snap[f"arm {i} ({ag.uid})/{j.name}"] = j.drive_target.clone()
         targets.append(snap)
     x, y = targets
     print(f"\nAfter reset(seed={a.seeds[0]}) following seed {a.between[0]} vs seed {a.between[1]}:")

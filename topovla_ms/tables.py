@@ -16,6 +16,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -326,7 +327,9 @@ def write_readme(path: str | Path, md: str) -> None:
     i, j = text.find(README_BEGIN), text.find(README_END)
     if i < 0 or j < i:
         raise ValueError(f"{path} has no '{README_BEGIN}' ... '{README_END}' block to write the tables into")
-    path.write_text(text[:i] + readme_block(md) + text[j + len(README_END) :])
+    tmp = path.with_name(path.name + ".partial")  # a crash mid-write leaves the README as it was
+    tmp.write_text(text[:i] + readme_block(md) + text[j + len(README_END) :])
+    os.replace(tmp, path)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
