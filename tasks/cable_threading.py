@@ -116,7 +116,7 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
     goal_rgba = (0.55, 0.2, 0.75, 1.0)
     anchor_rgba = (0.3, 0.3, 0.32, 1.0)
 
-    def __init__(self, *args, reconfiguration_freq: int | None = None, **kwargs):
+    def __init__(self, *args, **kwargs):
         c = self.cable_config
         if not (
             self.table_links % 2 == 0
@@ -127,16 +127,7 @@ class TopoCableThreadingEnv(TopoBimanualEnv):
                 "cable layout: table_links and rise_links must be even (their last joints bend about y) "
                 "and the grasp link must lie on the level part, before the tip"
             )
-        if reconfiguration_freq is None and kwargs.get("num_envs", 1) == 1:
-            # A fresh PhysX scene every episode. PhysX keeps solver and contact-cache state across a reset
-            # (persistent contact manifolds, friction anchors, constraint state) that no SAPIEN call clears
-            # and ManiSkill's get/set_state does not hold: with the gripper closed on the fixed-root cable,
-            # the first step after a reset then depends on how the previous episode ended, even though
-            # every pose, velocity, joint position and drive target is identical (tests/test_conformance.py).
-            # Rebuilding the scene costs ~0.3 s a reset on the CPU (an episode is ~200 steps); batched envs
-            # (num_envs > 1) need partial resets, which cannot reconfigure, and keep ManiSkill's default 0.
-            reconfiguration_freq = 1
-        super().__init__(*args, reconfiguration_freq=reconfiguration_freq, **kwargs)
+        super().__init__(*args, **kwargs)
 
     @property
     def _default_sim_config(self):

@@ -282,12 +282,24 @@ class TopoBimanualEnv(BaseEnv):
         camera_height: int = 224,
         domain_randomization: bool | DomainRandomizationConfig = False,
         render_detail: str = "auto",
+        reconfiguration_freq: int | None = None,
         **kwargs,
     ):
         """``render_detail``: the arms' visual meshes, ``"full"`` (ManiSkill's), ``"low"`` (decimated, ~13x
         fewer triangles: the CPU render path, tasks/render_detail.py) or ``"auto"`` (low on the
         ``physx_cpu`` sim backend, full otherwise). Only visual geometry differs; the resolved value is
-        ``self.render_detail``."""
+        ``self.render_detail``.
+
+        ``reconfiguration_freq``: ManiSkill's; ``None`` means 1 (a fresh scene every reset) for a single env
+        and 0 for batched envs. PhysX keeps solver and contact-cache state across a reset (persistent
+        contact manifolds, friction anchors) that no SAPIEN call clears and ManiSkill's get/set_state does
+        not hold, so with a gripper on a rope or cable an episode depended on the one its env ran before,
+        although every pose, velocity, joint position and drive target after the reset was identical
+        (tests/test_conformance.py; docs/evaluation.md, "Parallelism and reproducibility"). A fresh scene
+        makes a trial a function of its seed alone. Batched envs reset partially, which cannot
+        reconfigure, and keep ManiSkill's default of 0."""
+        if reconfiguration_freq is None:
+            reconfiguration_freq = 1 if kwargs.get("num_envs", 1) == 1 else 0
         if tuple(robot_uids) != ("panda", "panda"):
             raise ValueError(f"{type(self).__name__} supports robot_uids=('panda', 'panda'), got {robot_uids!r}")
         if camera_width <= 0 or camera_height <= 0:
@@ -307,7 +319,13 @@ class TopoBimanualEnv(BaseEnv):
         # None is what ManiSkill's tools pass for "the default": ours, not the Panda's pd_joint_delta_pos
         control_mode = "pd_ee_delta_pose" if control_mode is None else control_mode
         kwargs["render_backend"] = _default_render_backend(kwargs.get("render_backend", "gpu"))
-        super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
+        super().__init__(
+            *args,
+            robot_uids=robot_uids,
+            control_mode=control_mode,
+            reconfiguration_freq=reconfiguration_freq,
+            **kwargs,
+        )
 
     # ------------------------------------------------------------------ configs
     @property

@@ -57,6 +57,45 @@ def test_seeded_episodes_in_one_env_equal_fresh_envs(env_id):
         assert len(bad) == 0, f"seed {s}: state differs from step {int(bad[0])} (max {float(diff.max()):.3g})"
 
 
+def _oracle_episode(env, seed: int, max_steps: int) -> tuple[int, torch.Tensor]:
+    """(length, final flat env state) of the scripted oracle's episode from ``reset(seed=seed)``."""
+    from topovla_ms.planning.oracle import make_oracle
+
+    env.reset(seed=seed)
+    oracle = make_oracle(env)
+    oracle.reset(env)
+    steps = 0
+    while steps < max_steps:
+        _, _, _, _, info = env.step(oracle.act(env))
+        steps += 1
+        if bool(info["success"][0]):
+            break
+    return steps, env.unwrapped.get_state()[0].clone()
+
+
+def test_rope_oracle_episode_does_not_depend_on_the_episode_before():
+    """The oracle's Rope Pulling episode from seed 2000010 is the same after seed 2000008 as in a fresh env.
+
+    With one PhysX scene kept across resets (``reconfiguration_freq=0``) it ran 299 steps after 2000008
+    and 284 after 2000015 (benchmarks/trial_history_check.py): the gripper's contacts with the rope left
+    solver state behind that the env state does not hold, and evaluation reruns with ``workers > 1`` then
+    differed in a few trials. 50 random steps (the test above) do not touch the rope enough to show it.
+    """
+    env = _make("TopoRopePulling-v1")
+    try:
+        _oracle_episode(env, 2000008, 320)
+        after = _oracle_episode(env, 2000010, 320)
+    finally:
+        env.close()
+    env = _make("TopoRopePulling-v1")
+    try:
+        fresh = _oracle_episode(env, 2000010, 320)
+    finally:
+        env.close()
+    assert after[0] == fresh[0], f"episode lengths {after[0]} (after seed 2000008) vs {fresh[0]} (fresh env)"
+    assert torch.equal(after[1], fresh[1])
+
+
 def _look(env) -> np.ndarray:
     """Env 0's drawn appearance: scene-camera pose, table colour, light colours, ambient light."""
     u = env.unwrapped
