@@ -25,7 +25,10 @@ def read_trials(path: Path) -> dict[tuple[str, int], dict[str, str]]:
     missing = [k for k in ("method", "seed", *FIELDS) if rows and k not in rows[0]]
     if missing:
         raise SystemExit(f"{path}: not a trials file (no column {missing[0]!r})")
-    return {(r["method"], int(r["seed"])): r for r in rows}
+    try:
+        return {(r["method"], int(r["seed"])): r for r in rows}
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"{path}: a row has no integer seed ({e})") from None
 
 
 def main() -> None:
