@@ -1,10 +1,11 @@
-"""Batched, joint-limit-respecting inverse kinematics for the Panda TCP.
+"""The planner's IK search for the Panda TCP: many seeds per query through the project's one IK loop.
 
-pytorch-kinematics 0.7.6 (the version mani-skill 3.0.1 pins) returns "converged" Panda solutions that
-violate the joint limits, so we run our own damped-least-squares iteration and *project onto the limits
-inside every iteration*: the solver only ever visits feasible configurations, and a query is reported
-solved only if the clamped configuration itself meets the tolerances. Many random seeds per query run
-as one batch, which is what makes the solver fast on a CPU.
+The iteration (damped least squares projected onto the joint limits every step) is
+:func:`topovla_ms.ik.damped_least_squares_ik`, the same loop the tasks' reset placer runs from one seed.
+What this module adds is the search: random restarts batched with an optional start configuration, a
+per-iteration step cap, an optional validity test (e.g. collision-free), and a ranking that returns the
+converged seed closest to the start. A query is reported solved only if the (always feasible)
+configuration itself meets the tolerances.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .kinematics import PandaKinematics, quat_to_matrix, rotation_error
+from ..ik import damped_least_squares_ik
+from .kinematics import FKResult, PandaKinematics, quat_to_matrix, rotation_error
 
 
 @dataclass
@@ -104,32 +106,28 @@ def solve_ik(
     q = q.reshape(B * S, 7)
     p_target = target_pos.repeat_interleave(S, 0)
 
-    n_rows = 3 if R_target is None else 6
-    lam2_eye = (cfg.damping**2) * torch.eye(n_rows, dtype=dt)
-    w = torch.ones(n_rows, dtype=dt)
-    if R_target is not None:
-        w[3:] = cfg.rot_weight
-    for it in range(cfg.max_iters):
-        fk = kin.forward(q)
-        T = fk.tcp
-        err = p_target - T[:, :3, 3]
-        J = kin.jacobian(q, fk)
-        if R_target is None:
-            J = J[:, :3]
-            done = err.norm(dim=-1) <= cfg.pos_tol
-        else:
-            rerr = rotation_error(R_target, T[:, :3, :3])
-            done = (err.norm(dim=-1) <= cfg.pos_tol) & (rerr.norm(dim=-1) <= cfg.rot_tol)
-            err = torch.cat([err, rerr], dim=-1)
-        # Stop early once every query has a converged seed (iterates are already feasible).
-        if valid_fn is None and it % 4 == 3 and done.reshape(B, S).any(-1).all():
-            break
-        err = err * w
-        Jw = J * w[:, None]
-        JJt = Jw @ Jw.transpose(1, 2) + lam2_eye
-        dq = (Jw.transpose(1, 2) @ torch.linalg.solve(JJt, err.unsqueeze(-1))).squeeze(-1)
-        scale = (cfg.max_step / dq.abs().amax(-1, keepdim=True).clamp_min(1e-12)).clamp(max=1.0)
-        q = kin.clamp(q + dq * scale)  # the projection that keeps every iterate feasible
+    def fk(q: torch.Tensor) -> tuple[torch.Tensor, FKResult]:
+        f = kin.forward(q)
+        return f.tcp, f
+
+    q = damped_least_squares_ik(
+        fk,
+        kin.jacobian,
+        q,
+        kin.lower,
+        kin.upper,
+        p_target,
+        R_target,
+        rotation_error,
+        iterations=cfg.max_iters,
+        damping=cfg.damping,
+        rot_weight=cfg.rot_weight,
+        pos_tol=cfg.pos_tol,
+        rot_tol=cfg.rot_tol,
+        seeds_per_query=S,
+        early_stop=valid_fn is None,  # with a validity test, a converged seed may still be rejected
+        max_step=cfg.max_step,
+    )
 
     T = kin.tcp_pose(q)
     pos_err = (p_target - T[:, :3, 3]).norm(dim=-1)

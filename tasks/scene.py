@@ -34,6 +34,7 @@ from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
+from ..ik import damped_least_squares_ik, small_angle_rotation_error
 from .appearance import TEXTURE_KINDS, MaterialGroup, attach_solid_textures, paint_group
 from .render_detail import RENDER_DETAILS, ground_width, panda_agent_cls, resolve_render_detail
 
@@ -166,15 +167,17 @@ def _default_render_backend(requested: str) -> str:
 
 
 class PandaIK:
-    """Batched damped-least-squares IK of one Panda's TCP in its base frame, joint limits enforced.
+    """The reset placer: one Panda's TCP in its base frame, one seed per env, joint limits enforced.
 
     Used to place arms at task-specific start poses (e.g. a mismatched start through the rack); it runs
-    once per reset, so a fixed number of iterations over the whole batch is cheap and deterministic.
-    It is a *placer*, not a search: one seed per env, the null-space posture pull choosing the elbow,
-    clamped to the limits each iteration (pytorch-kinematics supplies only FK and the Jacobian, not its
-    IK solver). Planning's multi-seed, feasibility-checked solver is
-    :func:`topovla_ms.planning.ik.solve_ik`; ``tasks/`` does not import the privileged side, and every
-    reset state (hence every reported run) depends on this placer's exact numbers.
+    once per reset, so a fixed number of iterations over the whole batch is cheap and deterministic. It is
+    the project's one IK loop (:func:`topovla_ms.ik.damped_least_squares_ik`, shared with the planner's
+    multi-seed search) configured as a *placer*, not a search: the seed's null-space posture pull chooses
+    the elbow, no step cap, the small-angle rotation error. The chain is evaluated by pytorch-kinematics
+    (the planner has a faster all-links pass of the same URDF); every committed reset state was made with
+    these exact numbers, and the planner's pass differs from it by float rounding (~2e-7 rad in the
+    solution), which already changed 1 of 12 Rope Pulling oracle trials in a probe. ``tasks/`` does not
+    import ``planning/``.
     """
 
     def __init__(self, urdf_path: str, ee_link: str = "panda_hand_tcp", device: str | torch.device = "cpu"):
@@ -211,35 +214,23 @@ class PandaIK:
         # Resets run under ManiSkill's ``torch.device`` mode, whose per-op dispatch costs more than the
         # tiny IK ops themselves; every tensor here is created on an explicit device, so bypass it.
         with torch._C.DisableTorchFunction():
-            return self._solve(target_pos, target_rot, q0, iterations, damping, rot_weight, posture_gain)
-
-    def _solve(self, target_pos, target_rot, q0, iterations, damping, rot_weight, posture_gain):
-        q = q0.clone().to(torch.float32)
-        w = torch.tensor([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight], device=q.device)
-        eye = torch.eye(6, device=q.device)
-        for it in range(iterations):
-            m = self.fk(q)
-            pos_err = target_pos - m[:, :3, 3]
-
-            r_err = target_rot @ m[:, :3, :3].transpose(1, 2)
-            # rotation error as an axis-angle vector (small-angle form is enough near convergence)
-            rot_err = 0.5 * torch.stack(
-                [r_err[:, 2, 1] - r_err[:, 1, 2], r_err[:, 0, 2] - r_err[:, 2, 0], r_err[:, 1, 0] - r_err[:, 0, 1]], -1
+            q = damped_least_squares_ik(
+                lambda q: (self.fk(q), None),
+                lambda q, _: self.chain.jacobian(q),
+                q0.clone().to(torch.float32),
+                self.low,
+                self.high,
+                target_pos,
+                target_rot,
+                small_angle_rotation_error,
+                iterations=iterations,
+                damping=damping,
+                rot_weight=rot_weight,
+                pos_tol=5e-4,
+                rot_tol=5e-3,
+                posture_gain=posture_gain,
             )
-            if it % 4 == 3 and bool(((pos_err.norm(dim=-1) < 5e-4) & (rot_err.norm(dim=-1) < 5e-3)).all()):
-                break
-            err = torch.cat([pos_err, rot_err], -1) * w
-            jac = self.chain.jacobian(q) * w[None, :, None]
-            jjt = jac @ jac.transpose(1, 2) + (damping**2) * eye
-            pinv = jac.transpose(1, 2) @ torch.linalg.inv(jjt)  # [B, 7, 6]
-            dq = (pinv @ err[..., None])[..., 0]
-            # secondary task in the null space: stay near the seed posture (no elbow drift)
-            null = torch.eye(7, device=q.device) - pinv @ jac
-            if it < iterations // 2:  # then converge on the task alone (damping lets the posture pull)
-                dq = dq + (null @ (posture_gain * (q0 - q))[..., None])[..., 0]
-            q = torch.clamp(q + dq, self.low, self.high)
-        pos_err = torch.linalg.norm(target_pos - self.fk(q)[:, :3, 3], dim=-1)
-        return q, pos_err
+            return q, torch.linalg.norm(target_pos - self.fk(q)[:, :3, 3], dim=-1)
 
 
 class TopoBimanualEnv(BaseEnv):

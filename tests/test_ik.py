@@ -135,3 +135,59 @@ def test_one_rest_pose_for_the_resets_and_the_planner():
     assert len(panda_rest_qpos()) == 7
     np.testing.assert_array_equal(PANDA_REST_QPOS[:7], np.float32(panda_rest_qpos()))
     assert PANDA_REST_QPOS[7:].tolist() == pytest.approx([0.04, 0.04])  # fingers open
+
+
+def _dls(kin, q0, T, **kw):
+    """The shared loop on the planner's kinematics, counting FK passes."""
+    from topovla_ms.ik import damped_least_squares_ik
+
+    calls = []
+
+    def fk(q):
+        calls.append(1)
+        f = kin.forward(q)
+        return f.tcp, f
+
+    args = dict(iterations=60, damping=0.05, rot_weight=0.5, pos_tol=5e-4, rot_tol=5e-3) | kw
+    q = damped_least_squares_ik(
+        fk, kin.jacobian, q0, kin.lower, kin.upper, T[:, :3, 3], T[:, :3, :3], rotation_error_exact, **args
+    )
+    return q, len(calls)
+
+
+def rotation_error_exact(R_target, R):
+    from topovla_ms.planning.kinematics import rotation_error
+
+    return rotation_error(R_target, R)
+
+
+def test_shared_ik_loop_posture_pull_caps_and_stops(kin):
+    """The one IK loop: the placer's null-space pull keeps the seed's posture, the planner's step cap bounds
+    every iteration, the early stop fires once converged, and both forms of the rotation error agree."""
+    from topovla_ms.ik import small_angle_rotation_error
+
+    rest = kin.rest_qpos.expand(16, 7)
+    g = torch.Generator().manual_seed(4)
+    T = kin.tcp_pose(kin.clamp(rest + 0.3 * torch.randn(16, 7, generator=g, dtype=kin.dtype)))
+    q_free, n_free = _dls(kin, rest.clone(), T)
+    q_post, _ = _dls(kin, rest.clone(), T, posture_gain=0.1)
+    for q in (q_free, q_post):
+        assert (kin.tcp_pose(q)[:, :3, 3] - T[:, :3, 3]).norm(dim=-1).max() < 1e-3
+        assert kin.within_limits(q).all()
+    # same TCP, but the redundant joint stays nearer the seed with the pull
+    assert (q_post - rest).norm(dim=-1).mean() < (q_free - rest).norm(dim=-1).mean()
+    assert n_free < 60  # converged, stopped early
+    _, n_all = _dls(kin, rest.clone(), T, early_stop=False)
+    assert n_all == 60
+    # a 0.01 rad cap cannot cover a 0.3 rad offset in 5 iterations
+    q_cap, _ = _dls(kin, rest.clone(), T, iterations=5, max_step=0.01)
+    assert (q_cap - rest).abs().max() <= 5 * 0.01 + 1e-9
+    R = T[:, :3, :3]
+    small = quat_to_matrix(
+        torch.nn.functional.normalize(torch.tensor([1.0, 1e-3, -2e-3, 5e-4], dtype=kin.dtype), dim=0)
+    )
+    torch.testing.assert_close(
+        small_angle_rotation_error(small @ R, R), rotation_error_exact(small @ R, R), atol=1e-6, rtol=0
+    )
+    with pytest.raises(ValueError, match="damping"):
+        _dls(kin, rest.clone(), T, damping=0.0)
