@@ -144,3 +144,40 @@ def test_widened_stats_keep_the_checkpoint_where_the_data_fit(tmp_path):
     )
     torch.testing.assert_close(const.action_stats.std, wide.action_stats.std)  # here every narrow dim is constant
     torch.testing.assert_close(const.state_stats.std, kept.state_stats.std)  # the state's spread fits the data
+
+
+def test_loss_balance_gives_every_prompt_kind_the_same_pull():
+    """With loss_balance='prompt_kind' a kind whose errors are 10^4 times larger (Algorithm 1's corrections
+    under pi_base's statistics) pulls no harder than the nominal rows; 'none' is the plain mean."""
+    from topovla_ms.learners.vla.modeling_native import balanced_by_kind
+
+    err = torch.tensor([[0.1, 0.1], [0.2, 0.2], [1e3, 2e3], [3e3, 4e3]], requires_grad=True)
+    w = torch.tensor([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 0.0]])  # one padded step
+    kind = torch.tensor([0, 0, 1, 1])
+    loss = balanced_by_kind(err, w, kind)
+    assert loss.item() == pytest.approx(1.0)
+    (g,) = torch.autograd.grad(loss, err)
+    # d/d err of L_k / sg(L_k), halved over two kinds: w / (n_k L_k) / 2 -- the rows' share of their kind's loss
+    l0, l1 = 0.15, (1e3 + 2e3 + 3e3) / 3
+    torch.testing.assert_close(g[:2], torch.full((2, 2), 1 / (4 * l0) / 2))
+    torch.testing.assert_close(g[2:], w[2:] / (3 * l1) / 2)
+    # the per-row pull on each kind's own scale is what matters: relative to its kind's loss, equal
+    assert (g[:2] * l0).sum().item() == pytest.approx((g[2:] * l1).sum().item())
+    with pytest.raises(KeyError, match="prompt_kind"):
+        balanced_by_kind(err, w, None)
+    with pytest.raises(ValueError, match="loss_balance"):
+        NativeVLAConfig(loss_balance="source")
+    # the model's training loss uses it; its logged mse stays the plain mean
+    torch.manual_seed(0)
+    c = dict(image_size=32, encoder_channels=(16, 32), dim=64, heads=4, context_depth=1, expert_depth=1)
+    model = NativeVLA(NativeVLAConfig(**c, loss_balance="prompt_kind"))
+    batch = {
+        "image": torch.rand(4, 3, 32, 32),
+        "state": torch.randn(4, 32),
+        "text_ids": torch.randint(1, 100, (4, 24)),
+        "action": torch.randn(4, 10, 14) * torch.tensor([1.0, 1.0, 100.0, 100.0])[:, None, None],
+        "action_is_pad": torch.zeros(4, 10, dtype=torch.bool),
+        "prompt_kind": kind,
+    }
+    out = model(batch)
+    assert out["loss"].item() == pytest.approx(1.0) and out["mse"].item() > 100

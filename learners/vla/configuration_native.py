@@ -46,6 +46,12 @@ class NativeVLAConfig:
     # ~2,000 whose error owns the (clipped) gradient; as a class it is a bounded loss (BENCHMARKS "VLA learning").
     gripper_dims: tuple[int, ...] = ()
     gripper_loss_weight: float = 1.0
+    # "prompt_kind": each prompt kind's rows (nominal, correction, continuation) weigh the same in the loss,
+    # whatever its magnitude: a kind's mean loss is divided by its own (detached) value, a gradient of
+    # log L_k. Under pi_base's statistics Algorithm 1's corrections are targets of 10-2,000 standard
+    # deviations, their loss ~10^4 against ~0.1 for nominal rows, so with the clipped gradient the nominal
+    # half of a fine-tuning batch carries ~10^-5 of the update (BENCHMARKS "VLA learning"). "none": one mean.
+    loss_balance: str = "none"
     seed: int = 0  # noise seed of the inference wrapper (reset() restores it: reproducible rollouts)
     extra: dict[str, Any] = field(default_factory=dict)  # free-form notes carried into the checkpoint
 
@@ -60,6 +66,8 @@ class NativeVLAConfig:
             )
         if self.gripper_loss_weight < 0:
             raise ValueError(f"gripper_loss_weight must be >= 0, got {self.gripper_loss_weight}")
+        if self.loss_balance not in ("none", "prompt_kind"):
+            raise ValueError(f"loss_balance must be 'none' or 'prompt_kind', got {self.loss_balance!r}")
         if self.objective not in ("flow", "regression"):
             raise ValueError(f"objective must be 'flow' or 'regression', got {self.objective!r}")
         if self.dim % self.heads:

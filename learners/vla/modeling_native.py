@@ -150,6 +150,8 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         w = valid.float()
         loss = (err * w).sum() / w.sum().clamp_min(1.0)
         out = {"loss": loss, "mse": loss.detach()}
+        if self.config.loss_balance == "prompt_kind":
+            out["loss"] = balanced_by_kind(err, w, batch.get("prompt_kind"))
         if flow_dims is not None:
             if "action_raw" not in batch:
                 raise KeyError(
@@ -160,7 +162,7 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
                 self.gripper_logits(ctx, pad).float(), label, reduction="none"
             ).mean(-1)
             bce = (bce * w).sum() / w.sum().clamp_min(1.0)
-            out["loss"] = loss + self.config.gripper_loss_weight * bce
+            out["loss"] = out["loss"] + self.config.gripper_loss_weight * bce
             out["gripper_bce"] = bce.detach()
         return out
 
@@ -246,3 +248,19 @@ class NativeVLAPolicy:
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> NativeVLAPolicy:
         path = resolve_checkpoint(path)
         return cls(NativeVLA.from_pretrained(path), Processor.from_pretrained(path), device)
+
+
+def balanced_by_kind(err: torch.Tensor, w: torch.Tensor, kind: torch.Tensor | None) -> torch.Tensor:
+    """Mean over the prompt kinds present of ``L_k / sg(L_k)``, ``L_k`` a kind's mean of ``err [B, H]``
+    over its valid steps ``w [B, H]``: every kind pulls with the same weight, whatever its loss scale."""
+    if kind is None:
+        raise KeyError("loss_balance='prompt_kind' needs the batch's 'prompt_kind' (the loader stores it per frame)")
+    kind = kind.reshape(-1).long()
+    terms = []
+    for k in torch.unique(kind):
+        rows = (kind == k)[:, None].float() * w
+        n = rows.sum()
+        if n > 0:
+            lk = (err * rows).sum() / n
+            terms.append(lk / lk.detach().clamp_min(1e-12))
+    return torch.stack(terms).mean()
