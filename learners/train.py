@@ -249,26 +249,29 @@ def _config_defaults(model: nn.Module) -> dict[str, Any]:
         return {}
 
 
-def _check_same_config(model: nn.Module, ckpt: Path) -> None:
+def _check_same_config(model: nn.Module, ckpt: Path, fine_tune: bool = False) -> None:
     """A checkpoint whose saved model config differs from the model being trained is a clear error.
 
     A field the checkpoint's config lacks counts as that field's default: checkpoints saved before a
     field was added (with a default that keeps the old behaviour) still initialise a model that keeps it.
+    A fine-tune may change the config class's ``TRAINING_FIELDS`` (augmentation, loss); a resume may not.
     """
     own = _model_config(model)
     if own is None:
         return
     saved = {**_config_defaults(model), **read_config(ckpt)}
-    diff = sorted(k for k in set(own) | set(saved) if k != "extra" and own.get(k) != saved.get(k))
+    free = {"extra", *(getattr(type(model.config), "TRAINING_FIELDS", ()) if fine_tune else ())}
+    diff = sorted(k for k in set(own) | set(saved) if k not in free and own.get(k) != saved.get(k))
     if diff:
         details = ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs config {own.get(k)!r}" for k in diff[:6])
         raise ValueError(f"checkpoint {ckpt} was trained with a different model config ({details})")
 
 
-def load_model_weights(model: nn.Module, ckpt: str | Path) -> Path:
-    """Load a checkpoint's weights into ``model`` after checking its config matches."""
+def load_model_weights(model: nn.Module, ckpt: str | Path, fine_tune: bool = False) -> Path:
+    """Load a checkpoint's weights into ``model`` after checking its config matches (``fine_tune``: but for
+    its training-time fields)."""
     path = resolve_checkpoint(ckpt)
-    _check_same_config(model, path)
+    _check_same_config(model, path, fine_tune)
     if hasattr(model, "load_pretrained_weights"):
         model.load_pretrained_weights(path)
     else:
@@ -498,7 +501,7 @@ def train(
     if init_from is not None and resume:
         raise ValueError("pass either init_from (fine-tune from weights) or resume (continue a run), not both")
     if init_from is not None:
-        load_model_weights(model, init_from)
+        load_model_weights(model, init_from, fine_tune=True)
     model.to(device)
     optimizer = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps)
     scheduler = torch.optim.lr_scheduler.LambdaLR(

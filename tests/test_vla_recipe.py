@@ -181,3 +181,30 @@ def test_loss_balance_gives_every_prompt_kind_the_same_pull():
     }
     out = model(batch)
     assert out["loss"].item() == pytest.approx(1.0) and out["mse"].item() > 100
+
+
+def test_a_fine_tune_takes_its_training_options_and_the_checkpoints_architecture(tmp_path):
+    """`train-vla --init-from` with `--set model.loss_balance=...` trains with it (it used to be dropped
+    silently: the whole model section came from the checkpoint); an architecture override is not a
+    fine-tune's to make, and a resume may not change even a training option."""
+    from topovla_ms.learners.checkpoint import read_config, resolve_checkpoint
+    from topovla_ms.train_vla import train_vla
+
+    root = write_dataset(tmp_path / "d", episodes=4, T=12)
+    model = dict(image_size=32, encoder_channels=[16, 32], dim=32, heads=2, context_depth=1, expert_depth=1)
+    train_cfg = dict(steps=2, batch_size=4, log_every=1, save_every=2, num_threads=1, warmup_steps=0)
+    data = dict(dirs=[str(root)], draw_prompts=False, stats_batches=1)
+
+    def run(out, model_over=None, **kw):
+        cfg = dict(policy="native_vla", model={**model, **(model_over or {})}, data=data)
+        return train_vla({**cfg, "train": {**train_cfg, "output_dir": str(tmp_path / out)}}, **kw)
+
+    run("base")
+    base = tmp_path / "base"
+    run("tuned", {"loss_balance": "prompt_kind", "dim": 64}, init_from=base)
+    saved = read_config(resolve_checkpoint(tmp_path / "tuned"))
+    assert saved["loss_balance"] == "prompt_kind" and saved["dim"] == 32  # this run's loss, the checkpoint's width
+    lines = (tmp_path / "tuned" / "metrics.jsonl").read_text().splitlines()
+    assert all('"loss": 1.0' in ln for ln in lines)  # the balanced loss (each kind L_k / sg(L_k))
+    with pytest.raises(ValueError, match="loss_balance"):
+        run("tuned", {"loss_balance": "none"}, resume=True)

@@ -277,8 +277,11 @@ def train_vla(
     stats_from, widen = None, False
     if init_from is not None:
         init_ckpt = resolve_checkpoint(init_from)
-        # the checkpoint's architecture
-        model_cfg = make_config(policy, {k: v for k, v in read_config(init_ckpt).items() if k != "type"})
+        # the checkpoint's architecture; the training-time options (augmentation, loss) are this run's
+        fields = {k: v for k, v in read_config(init_ckpt).items() if k != "type"}
+        for name in getattr(type(run.model), "TRAINING_FIELDS", ()):
+            fields[name] = getattr(run.model, name)
+        model_cfg = make_config(policy, fields)
         # data.stats: data -> statistics of this run's data (D_train holds actions far outside D_nominal's
         # spread: Algorithm 1's corrections rotate the gripper, 10-45 nominal std devs; BENCHMARKS "VLA learning")
         stats_from = None if data.stats == "data" else init_ckpt

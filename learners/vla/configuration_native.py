@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from topovla_ms.learners.layers import check_encoder_geometry
 
@@ -17,6 +17,17 @@ class NativeVLAConfig:
     """
 
     type: str = "native_vla"
+    # Training-time options a fine-tune (``train-vla --init-from``) takes from its own run's ``model``
+    # section; every other field is the checkpoint's architecture.
+    TRAINING_FIELDS: ClassVar[tuple[str, ...]] = (
+        "image_shift",
+        "dropout",
+        "loss_balance",
+        "gripper_loss_weight",
+        "time_beta_alpha",
+        "time_beta_beta",
+        "time_min",
+    )
     # inputs / outputs
     image_size: int = 96  # square input side in pixels (images are resized by the processor)
     state_dim: int = 32  # robot state size S (docs/CONTRACTS.md: 2 x (9 qpos + 7 TCP pose))
