@@ -35,6 +35,7 @@ train_vlm:
 train_vla:
   preset: configs/vla/quickstart.yaml
   init: base                  # fine-tune pi_base on D_train (the architecture and statistics are pi_base's)
+  model: {image_shift: 2}     # training-time options are this section's (pi_base's shift)
   train: {steps: 4, batch_size: 8, warmup_steps: 1, save_every: 0, plot: false, ema_decay: 0.9}
   data: {stats_batches: 2, nominal_share: 0.5}
 train_peek_vlm:
