@@ -163,6 +163,11 @@ def test_loss_balance_gives_every_prompt_kind_the_same_pull():
     torch.testing.assert_close(g[2:], w[2:] / (3 * l1) / 2)
     # the per-row pull on each kind's own scale is what matters: relative to its kind's loss, equal
     assert (g[:2] * l0).sum().item() == pytest.approx((g[2:] * l1).sum().item())
+    # power 0: the kinds' plain means; 0.5: each kind's term is sqrt(L_k)
+    assert balanced_by_kind(err, w, kind, 0.0).item() == pytest.approx((l0 + l1) / 2)
+    assert balanced_by_kind(err, w, kind, 0.5).item() == pytest.approx((l0**0.5 + l1**0.5) / 2)
+    with pytest.raises(ValueError, match="loss_balance_power"):
+        NativeVLAConfig(loss_balance_power=1.5)
     with pytest.raises(KeyError, match="prompt_kind"):
         balanced_by_kind(err, w, None)
     with pytest.raises(ValueError, match="loss_balance"):

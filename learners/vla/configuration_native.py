@@ -23,6 +23,7 @@ class NativeVLAConfig:
         "image_shift",
         "dropout",
         "loss_balance",
+        "loss_balance_power",
         "gripper_loss_weight",
         "time_beta_alpha",
         "time_beta_beta",
@@ -63,6 +64,8 @@ class NativeVLAConfig:
     # deviations, their loss ~10^4 against ~0.1 for nominal rows, so with the clipped gradient the nominal
     # half of a fine-tuning batch carries ~10^-5 of the update (BENCHMARKS "VLA learning"). "none": one mean.
     loss_balance: str = "none"
+    # with loss_balance: each kind's term is L_k / sg(L_k)^power; 1 = equal pull, 0 = the kinds' plain means
+    loss_balance_power: float = 1.0
     seed: int = 0  # noise seed of the inference wrapper (reset() restores it: reproducible rollouts)
     extra: dict[str, Any] = field(default_factory=dict)  # free-form notes carried into the checkpoint
 
@@ -77,6 +80,8 @@ class NativeVLAConfig:
             )
         if self.gripper_loss_weight < 0:
             raise ValueError(f"gripper_loss_weight must be >= 0, got {self.gripper_loss_weight}")
+        if not 0.0 <= self.loss_balance_power <= 1.0:
+            raise ValueError(f"loss_balance_power must be in [0, 1], got {self.loss_balance_power}")
         if self.loss_balance not in ("none", "prompt_kind"):
             raise ValueError(f"loss_balance must be 'none' or 'prompt_kind', got {self.loss_balance!r}")
         if self.objective not in ("flow", "regression"):

@@ -151,7 +151,7 @@ class NativeVLA(NativeCheckpointMixin, nn.Module):
         loss = (err * w).sum() / w.sum().clamp_min(1.0)
         out = {"loss": loss, "mse": loss.detach()}
         if self.config.loss_balance == "prompt_kind":
-            out["loss"] = balanced_by_kind(err, w, batch.get("prompt_kind"))
+            out["loss"] = balanced_by_kind(err, w, batch.get("prompt_kind"), self.config.loss_balance_power)
         if flow_dims is not None:
             if "action_raw" not in batch:
                 raise KeyError(
@@ -250,9 +250,10 @@ class NativeVLAPolicy:
         return cls(NativeVLA.from_pretrained(path), Processor.from_pretrained(path), device)
 
 
-def balanced_by_kind(err: torch.Tensor, w: torch.Tensor, kind: torch.Tensor | None) -> torch.Tensor:
-    """Mean over the prompt kinds present of ``L_k / sg(L_k)``, ``L_k`` a kind's mean of ``err [B, H]``
-    over its valid steps ``w [B, H]``: every kind pulls with the same weight, whatever its loss scale."""
+def balanced_by_kind(err: torch.Tensor, w: torch.Tensor, kind: torch.Tensor | None, power: float = 1.0) -> torch.Tensor:
+    """Mean over the prompt kinds present of ``L_k / sg(L_k)^power``, ``L_k`` a kind's mean of ``err [B, H]``
+    over its valid steps ``w [B, H]``. ``power`` 1: every kind pulls with the same weight, whatever its loss
+    scale (a gradient of log L_k); 0: the kinds' plain means; between: a kind's pull grows as L_k^(1-power)."""
     if kind is None:
         raise KeyError("loss_balance='prompt_kind' needs the batch's 'prompt_kind' (the loader stores it per frame)")
     kind = kind.reshape(-1).long()
@@ -262,5 +263,5 @@ def balanced_by_kind(err: torch.Tensor, w: torch.Tensor, kind: torch.Tensor | No
         n = rows.sum()
         if n > 0:
             lk = (err * rows).sum() / n
-            terms.append(lk / lk.detach().clamp_min(1e-12))
+            terms.append(lk / lk.detach().clamp_min(1e-12) ** power)
     return torch.stack(terms).mean()
