@@ -204,6 +204,9 @@ def test_a_fine_tune_takes_its_training_options_and_the_checkpoints_architecture
         cfg = dict(policy="native_vla", model={**model, **(model_over or {})}, data=data)
         return train_vla({**cfg, "train": {**train_cfg, "output_dir": str(tmp_path / out)}}, **kw)
 
+    import dataclasses
+
+    assert set(NativeVLAConfig.TRAINING_FIELDS) <= {f.name for f in dataclasses.fields(NativeVLAConfig)}
     run("base")
     base = tmp_path / "base"
     run("tuned", {"loss_balance": "prompt_kind", "dim": 64}, init_from=base)
