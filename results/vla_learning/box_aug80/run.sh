@@ -12,6 +12,11 @@ R=${R:-/work/exp/box_fresh/seed2}; O=${O:-/work/exp/box_aug80}; N=${N:-80}
 mkdir -p $O
 T=.venv/bin/topovla
 E="$T evaluate --task box_pickup --trials 20 --split val --image-size 128 --set gt_prompts.num_candidates=4 --workers 1 --videos 0"
+evalboth() {  # name, VLA checkpoint: ours-gt on the nominal and the mismatched validation starts
+  local N=$1 V=$2
+  [ -e $O/eval_nom_$N/results.json ] || $E --method ours-gt:$V --mismatch-prob 0.0 --out $O/eval_nom_$N > $O/eval_nom_$N.log 2>&1
+  [ -e $O/eval_mis_$N/results.json ] || $E --method ours-gt:$V --mismatch-prob 1.0 --out $O/eval_mis_$N > $O/eval_mis_$N.log 2>&1
+}
 # pi_base on the nominal validation starts
 [ -e $O/eval_nom_pibase/results.json ] || $E --method base:$R/train_base --mismatch-prob 0.0 --out $O/eval_nom_pibase > $O/eval_nom_pibase.log 2>&1
 # Algorithm 1 extended to N instances (waits for R's augment stage when R is still running)
@@ -35,14 +40,8 @@ if [ ! -e $O/vla_aug$N/checkpoints/latest ]; then
     --set train.steps=500 --set train.lr=3.0e-4 --set train.warmup_steps=50 --set data.nominal_share=0.5 \
     > $O/train_aug$N.log 2>&1
 fi
-for m in 0.0 1.0; do
-  k=$([ $m = 0.0 ] && echo nom || echo mis)
-  [ -e $O/eval_${k}_aug$N/results.json ] || $E --method ours-gt:$O/vla_aug$N --mismatch-prob $m --out $O/eval_${k}_aug$N > $O/eval_${k}_aug$N.log 2>&1
-done
+evalboth aug$N $O/vla_aug$N
 # the preset's own ours' VLA (R's train_vla) on the same starts
 until grep -qs '"status": "done"' $R/train_vla/_stage.json; do sleep 30; done
-for m in 0.0 1.0; do
-  k=$([ $m = 0.0 ] && echo nom || echo mis)
-  [ -e $O/eval_${k}_preset40/results.json ] || $E --method ours-gt:$R/train_vla --mismatch-prob $m --out $O/eval_${k}_preset40 > $O/eval_${k}_preset40.log 2>&1
-done
+evalboth preset40 $R/train_vla
 echo done > $O/done.txt

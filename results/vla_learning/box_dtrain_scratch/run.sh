@@ -30,9 +30,7 @@ for N in ${@:-uniform share05}; do
   # shellcheck disable=SC2086
   [ -e $O/vla_$N/checkpoints/latest ] || $T train-vla --config configs/vla/cpu.yaml \
       --data $R/collect/data $R/augment/data --output $O/vla_$N --overwrite $ARGS > $O/train_$N.log 2>&1
-  for m in 0.0 1.0; do
-    k=$([ $m = 0.0 ] && echo nom || echo mis)
-    [ -e $O/eval_${k}_$N/results.json ] || $E --method ours-gt:$O/vla_$N --mismatch-prob $m --out $O/eval_${k}_$N > $O/eval_${k}_$N.log 2>&1
-  done
+  [ -e $O/eval_nom_$N/results.json ] || $E --method ours-gt:$O/vla_$N --mismatch-prob 0.0 --out $O/eval_nom_$N > $O/eval_nom_$N.log 2>&1
+  [ -e $O/eval_mis_$N/results.json ] || $E --method ours-gt:$O/vla_$N --mismatch-prob 1.0 --out $O/eval_mis_$N > $O/eval_mis_$N.log 2>&1
 done
 echo done > $O/done.txt
