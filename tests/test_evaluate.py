@@ -209,7 +209,9 @@ def test_trial_log_survives_a_crash_and_resume_runs_only_missing_trials(ckpts, t
 @pytest.mark.sim
 def test_ground_truth_prompter_corrects_then_continues(tmp_path):
     """Mismatched start: a planned correction path (cached), then after the oracle restores h* a
-    continuation arrow toward the next subgoal; a nominal start gets no prompt."""
+    continuation arrow toward the next subgoal for at most ContinueTask's budget; a nominal start gets no prompt."""
+    from topovla_ms.augment import AugmentConfig
+    from topovla_ms.data.loader import GRIPPER_DIMS
     from topovla_ms.gt_prompts import GroundTruthPrompter, GTPromptConfig
     from topovla_ms.planning.oracle import make_oracle
 
@@ -245,6 +247,20 @@ def test_ground_truth_prompter_corrects_then_continues(tmp_path):
         assert int(info["hv"][0]) == u.h_star and bool(info["hv_valid"][0])
         wp, kind = gt(env, info)
         assert int(kind[0]) == PromptKind.CONTINUATION and wp[0].shape == (2, 2)
+        # the arrow lasts at most ContinueTask's budget (no D_cont frame is further from its x+), then nominal
+        assert gt.continuation_steps == AugmentConfig().continue_steps
+        gt.continuation_steps = 3
+        hold = torch.zeros_like(oracle.act(env))  # zero EE deltas, the grippers as the oracle holds them
+        hold[:, list(GRIPPER_DIMS)] = oracle.act(env)[:, list(GRIPPER_DIMS)]
+        for _ in range(2):
+            _, _, _, _, info = env.step(hold)
+        _, kind = gt(env, info)
+        assert int(kind[0]) == PromptKind.CONTINUATION and int(info["hv"][0]) == u.h_star
+        _, _, _, _, info = env.step(hold)
+        wp, kind = gt(env, info)
+        assert int(kind[0]) == PromptKind.NONE and wp[0].shape[0] == 0
+        with pytest.raises(ValueError, match="continuation_steps"):
+            GTPromptConfig(continuation_steps=-1)
 
         _, info = env.reset(seed=7, options={"mismatch_prob": 0.0})
         gt.reset(env, 7)

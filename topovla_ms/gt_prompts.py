@@ -11,7 +11,11 @@ errors cost. The prompts follow the rules the training data was made with (Algor
   subgoal from this state stands in (retried after `retry_after` policy updates).
 - h^v == h* after a correction in this episode: a **continuation** arrow from the active TCP to the next
   subgoal of a scripted oracle reset at the state where h* was regained (as `continue_task` picks it),
-  until the oracle counts that subgoal as reached.
+  until the oracle counts that subgoal as reached or `continuation_steps` env steps have passed since h*
+  was regained, whichever comes first. The budget is ContinueTask's (`AugmentConfig.continue_steps`):
+  no D_cont frame lies further from its x+ than that, so an arrow shown for longer is a prompt the VLA
+  never saw. (Without it a policy that stops a few mm short of the oracle's tolerance saw the arrow up
+  to the end of the episode, through the grasp and the lift that nominal, unprompted data teach.)
 - otherwise no prompt (nominal).
 
 Where `hv_valid` is False (the loop passes through the obstacle's tolerance band) the last well-defined
@@ -48,10 +52,15 @@ class GTPromptConfig:
     retry_after: int = 3  # policy updates before a failed plan is tried again (planning costs seconds)
     active_arm: int | None = None  # None: the task's (TaskSpec.active_arm)
     correction_rotation: str = "planned"  # AugmentConfig.correction_rotation: match the data's
+    # env steps a continuation arrow is shown at most after h* is regained; None: ContinueTask's budget
+    # (AugmentConfig.continue_steps), the longest continuation in the training data
+    continuation_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.num_candidates < 1:
             raise ValueError(f"num_candidates must be >= 1, got {self.num_candidates}")
+        if self.continuation_steps is not None and self.continuation_steps < 0:
+            raise ValueError(f"continuation_steps must be >= 0 or None, got {self.continuation_steps}")
         if self.retry_after < 0:
             raise ValueError(f"retry_after must be >= 0, got {self.retry_after}")
         if self.active_arm not in (None, 0, 1):
@@ -88,6 +97,11 @@ class GroundTruthPrompter:
             correction_rotation=self.config.correction_rotation,
             progress=False,
         )
+        self.continuation_steps = (
+            self.config.continuation_steps
+            if self.config.continuation_steps is not None
+            else self.augment_config.continue_steps
+        )
         self.waypoint_config = waypoint_config or WaypointConfig()
         self.h_star = int(u.h_star)
         self.image_size = (int(u.camera_height), int(u.camera_width))
@@ -104,7 +118,8 @@ class GroundTruthPrompter:
         self._since_failure = 0
         self._last_hv: int | None = None  # last well-defined (hv_valid) h^v
         self._corrected = False  # h^v was != h* at some policy update of this episode
-        self._cont: tuple[Any, torch.Tensor] | None = None  # (oracle reset where h* was regained, its subgoal)
+        # (oracle reset where h* was regained, its subgoal, env step then)
+        self._cont: tuple[Any, torch.Tensor, int] | None = None
         self.plans = 0
         self.plan_failures = 0
         self.kinds_shown: list[int] = []
@@ -167,14 +182,15 @@ class GroundTruthPrompter:
     def _continuation(self, env: Any, tcp: torch.Tensor, cam: Camera) -> tuple[torch.Tensor, PromptKind]:
         from topovla_ms.planning.oracle import make_oracle
 
+        step = int(torch.as_tensor(env.unwrapped.elapsed_steps).reshape(-1)[0])
         if self._cont is None:  # h* just regained: the next subgoal is the one an oracle starts from here
             tracker = make_oracle(env)
             tracker.reset(env)
-            self._cont = (tracker, tracker.subgoal_index.clamp(max=len(tracker.subgoal_names) - 1))
-        tracker, idx = self._cont
+            self._cont = (tracker, tracker.subgoal_index.clamp(max=len(tracker.subgoal_names) - 1), step)
+        tracker, idx, since = self._cont
         targets = tracker.next_subgoal_targets(env)
-        if bool(tracker.reached(env, idx, targets).all()):
-            self._corrected, self._cont = False, None  # subgoal reached: nominal from here on
+        if step - since >= self.continuation_steps or bool(tracker.reached(env, idx, targets).all()):
+            self._corrected, self._cont = False, None  # subgoal reached or budget spent: nominal from here on
             return empty_waypoints(), PromptKind.NONE
         goal = targets[0, self.arm, :3].cpu().double()
         return continuation_waypoints(tcp, goal, cam, self.waypoint_config), PromptKind.CONTINUATION

@@ -1,0 +1,82 @@
+"""Replace one method's trials in a committed run with a re-evaluation on the same trials.
+
+Why: a change to how one method is evaluated (here `ours-gt`'s prompt rule) should not cost rerunning
+every stage and method of a 30-90 minute pipeline run. The re-evaluation runs the same preset's
+stages (their caches or a deterministic regeneration) and evaluates the changed method together with a
+*check* method whose evaluation did not change; the check method's trials must equal the committed
+ones trial by trial (success, length, h^v at every update), which shows the regenerated checkpoints are
+the committed run's. Only then are the changed method's trials swapped in and results.json,
+trials.csv, report.md and success.png rewritten by the library's own `write_report`.
+
+    python results/replace_method.py --run results/box_pickup/seed0 \
+        --eval <pipeline out>/evaluate --replace ours-gt --check ours-noprompt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from topovla_ms.report import TrialResult, write_report
+
+_META = ("split", "seed_kind", "first_seed", "last_seed", "n", "task", "mismatch_prob")
+
+
+def _trials(results: dict, method: str) -> dict[int, dict]:
+    return {int(t["seed"]): t for t in results["trials"] if t["method"] == method}
+
+
+def _outcome(t: dict) -> tuple:
+    return (
+        t["success"],
+        t["mismatched_start"],
+        t["reached_h_star"],
+        t["length"],
+        tuple(u["hv"] for u in t["updates"]),
+    )
+
+
+def replace_method(run: Path, new: Path, replace: str, check: list[str]) -> dict:
+    """Swap `replace`'s trials of `run/results.json` for those of `new/results.json`; returns a summary."""
+    old_r = json.loads((run / "results.json").read_text())
+    new_r = json.loads((new / "results.json").read_text())
+    for k in _META:
+        if old_r.get(k) != new_r.get(k):
+            raise ValueError(f"{k} differs: committed {old_r.get(k)!r}, re-evaluation {new_r.get(k)!r}")
+    if replace not in old_r["methods"] or replace not in new_r["methods"]:
+        raise ValueError(f"{replace!r} must be a method of both runs ({old_r['methods']} / {new_r['methods']})")
+    if not check:
+        raise ValueError("name at least one --check method: it shows the checkpoints are the committed run's")
+    for m in check:
+        a, b = _trials(old_r, m), _trials(new_r, m)
+        if not a or set(a) != set(b):
+            raise ValueError(f"check method {m!r}: the runs hold different trials ({len(a)} / {len(b)})")
+        diff = [s for s in sorted(a) if _outcome(a[s]) != _outcome(b[s])]
+        if diff:
+            raise ValueError(f"check method {m!r} differs on seeds {diff[:10]}: not the committed checkpoints")
+    repl = _trials(new_r, replace)
+    if set(repl) != set(_trials(old_r, replace)):
+        raise ValueError(f"{replace!r}: the re-evaluation holds other seeds than the committed run")
+    before = sum(t["success"] for t in _trials(old_r, replace).values())
+    trials = [repl[int(t["seed"])] if t["method"] == replace else t for t in old_r["trials"]]
+    meta = {k: v for k, v in old_r.items() if k not in ("summaries", "analysis", "trials")}
+    write_report([TrialResult(**t) for t in trials], run, meta=meta)
+    return {"run": str(run), "method": replace, "success_before": before, "success_after": sum(t["success"] for t in repl.values()),
+            "trials": len(repl), "checked": check}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True, help="committed run folder (results.json)")
+    p.add_argument("--eval", type=Path, required=True, help="re-evaluation folder (results.json)")
+    p.add_argument("--replace", required=True, help="the method whose trials are replaced")
+    p.add_argument("--check", action="append", default=[], help="a method that must match trial by trial")
+    a = p.parse_args(argv)
+    print(json.dumps(replace_method(a.run, a.eval, a.replace, a.check)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
