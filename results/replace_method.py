@@ -45,8 +45,9 @@ def replace_method(run: Path, new: Path, replace: str, check: list[str]) -> dict
     for k in _META:
         if old_r.get(k) != new_r.get(k):
             raise ValueError(f"{k} differs: committed {old_r.get(k)!r}, re-evaluation {new_r.get(k)!r}")
-    if replace not in old_r["methods"] or replace not in new_r["methods"]:
-        raise ValueError(f"{replace!r} must be a method of both runs ({old_r['methods']} / {new_r['methods']})")
+    methods = [sorted({t["method"] for t in r["trials"]}) for r in (old_r, new_r)]
+    if replace not in methods[0] or replace not in methods[1]:
+        raise ValueError(f"{replace!r} must be a method of both runs ({methods[0]} / {methods[1]})")
     if not check:
         raise ValueError("name at least one --check method: it shows the checkpoints are the committed run's")
     for m in check:
@@ -63,8 +64,8 @@ def replace_method(run: Path, new: Path, replace: str, check: list[str]) -> dict
     trials = [repl[int(t["seed"])] if t["method"] == replace else t for t in old_r["trials"]]
     meta = {k: v for k, v in old_r.items() if k not in ("summaries", "analysis", "trials")}
     write_report([TrialResult(**t) for t in trials], run, meta=meta)
-    return {"run": str(run), "method": replace, "success_before": before, "success_after": sum(t["success"] for t in repl.values()),
-            "trials": len(repl), "checked": check}
+    after = sum(t["success"] for t in repl.values())
+    return {"run": str(run), "method": replace, "success_before": before, "success_after": after, "checked": check}
 
 
 def main(argv: list[str] | None = None) -> int:

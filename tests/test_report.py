@@ -58,3 +58,37 @@ def test_summaries_and_tables(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_trials(tmp_path / "missing.json")
     assert json.loads(paths["json"].read_text())["summaries"][0]["task"] == "box_pickup"
+
+
+def test_replace_method_swaps_one_method_after_an_identity_check(tmp_path):
+    """results/replace_method.py: the replaced method's trials come from the re-evaluation, every other
+    method's stay; a check method that differs in any trial, or other seeds / splits, refuse the swap."""
+    import importlib.util
+    from dataclasses import replace
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "results" / "replace_method.py"
+    spec = importlib.util.spec_from_file_location("replace_method", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    meta = dict(split="test", first_seed=0, last_seed=9, n=10, task="box_pickup", mismatch_prob=0.5)
+    old = _trials()
+    write_report(old, tmp_path / "run", meta=meta)
+    rerun = [replace(t, success=True, length=90) if t.method == "ours" else t for t in old]
+    write_report(rerun, tmp_path / "new", meta=meta)
+    out = mod.replace_method(tmp_path / "run", tmp_path / "new", "ours", ["base"])
+    assert (out["success_before"], out["success_after"]) == (9, 10)
+    got = {(t.method, t.seed): t for t in load_trials(tmp_path / "run" / "results.json")}
+    assert all(got[("ours", s)].length == 90 for s in range(10))
+    assert [got[("base", s)] for s in range(10)] == [t for t in old if t.method == "base"]
+
+    moved = [replace(t, length=101) if (t.method, t.seed) == ("base", 3) else t for t in rerun]
+    write_report(moved, tmp_path / "moved", meta=meta)
+    with pytest.raises(ValueError, match=r"check method 'base' differs on seeds \[3\]"):
+        mod.replace_method(tmp_path / "run", tmp_path / "moved", "ours", ["base"])
+    write_report(rerun, tmp_path / "val", meta={**meta, "split": "val"})
+    with pytest.raises(ValueError, match="split differs"):
+        mod.replace_method(tmp_path / "run", tmp_path / "val", "ours", ["base"])
+    with pytest.raises(ValueError, match="--check"):
+        mod.replace_method(tmp_path / "run", tmp_path / "new", "ours", [])
