@@ -1,15 +1,18 @@
-"""Replace one method's trials in a committed run with a re-evaluation on the same trials.
+"""Replace some methods' trials in a committed run with a re-evaluation on the same trials.
 
-Why: a change to how one method is evaluated (here `ours-gt`'s prompt rule) should not cost rerunning
-every stage and method of a 30-90 minute pipeline run. The re-evaluation runs the same preset's
-stages (their caches or a deterministic regeneration) and evaluates the changed method together with a
-*check* method whose evaluation did not change; the check method's trials must equal the committed
-ones trial by trial (success, length, h^v at every update), which shows the regenerated checkpoints are
-the committed run's. Only then are the changed method's trials swapped in and results.json,
-trials.csv, report.md and success.png rewritten by the library's own `write_report`.
+Why: a change to how some methods are trained or evaluated (`ours-gt`'s prompt rule, ours' fine-tune)
+should not cost rerunning every stage and method of a 30-90 minute pipeline run. The re-evaluation runs
+the same preset's stages (their caches or a deterministic regeneration) and evaluates the changed
+methods together with a *check* method whose checkpoints and evaluation did not change; the check
+method's trials must equal the committed ones trial by trial (success, length, h^v at every update),
+which shows the regenerated upstream checkpoints are the committed run's. Only then are the changed
+methods' trials swapped in and results.json, trials.csv, report.md and success.png rewritten by the
+library's own `write_report`.
 
     python results/replace_method.py --run results/box_pickup/seed0 \
         --eval <pipeline out>/evaluate --replace ours-gt --check ours-noprompt
+    python results/replace_method.py --run results/box_pickup/seed0 --eval <out>/evaluate \
+        --replace ours --replace ours-noprompt --replace ours-gt --check base
 """
 
 from __future__ import annotations
@@ -38,16 +41,20 @@ def _outcome(t: dict) -> tuple:
     )
 
 
-def replace_method(run: Path, new: Path, replace: str, check: list[str]) -> dict:
+def replace_method(run: Path, new: Path, replace: str | list[str], check: list[str]) -> dict:
     """Swap `replace`'s trials of `run/results.json` for those of `new/results.json`; returns a summary."""
+    names = [replace] if isinstance(replace, str) else list(replace)
+    if not names or set(names) & set(check):
+        raise ValueError(f"replace {names} must be non-empty and distinct from check {check}")
     old_r = json.loads((run / "results.json").read_text())
     new_r = json.loads((new / "results.json").read_text())
     for k in _META:
         if old_r.get(k) != new_r.get(k):
             raise ValueError(f"{k} differs: committed {old_r.get(k)!r}, re-evaluation {new_r.get(k)!r}")
     methods = [sorted({t["method"] for t in r["trials"]}) for r in (old_r, new_r)]
-    if replace not in methods[0] or replace not in methods[1]:
-        raise ValueError(f"{replace!r} must be a method of both runs ({methods[0]} / {methods[1]})")
+    for name in names:
+        if name not in methods[0] or name not in methods[1]:
+            raise ValueError(f"{name!r} must be a method of both runs ({methods[0]} / {methods[1]})")
     if not check:
         raise ValueError("name at least one --check method: it shows the checkpoints are the committed run's")
     for m in check:
@@ -57,22 +64,24 @@ def replace_method(run: Path, new: Path, replace: str, check: list[str]) -> dict
         diff = [s for s in sorted(a) if _outcome(a[s]) != _outcome(b[s])]
         if diff:
             raise ValueError(f"check method {m!r} differs on seeds {diff[:10]}: not the committed checkpoints")
-    repl = _trials(new_r, replace)
-    if set(repl) != set(_trials(old_r, replace)):
-        raise ValueError(f"{replace!r}: the re-evaluation holds other seeds than the committed run")
-    before = sum(t["success"] for t in _trials(old_r, replace).values())
-    trials = [repl[int(t["seed"])] if t["method"] == replace else t for t in old_r["trials"]]
+    repl = {name: _trials(new_r, name) for name in names}
+    summary = {"run": str(run), "checked": check}
+    for name in names:
+        if set(repl[name]) != set(_trials(old_r, name)):
+            raise ValueError(f"{name!r}: the re-evaluation holds other seeds than the committed run")
+        before = sum(t["success"] for t in _trials(old_r, name).values())
+        summary[name] = {"success_before": before, "success_after": sum(t["success"] for t in repl[name].values())}
+    trials = [repl[t["method"]][int(t["seed"])] if t["method"] in repl else t for t in old_r["trials"]]
     meta = {k: v for k, v in old_r.items() if k not in ("summaries", "analysis", "trials")}
     write_report([TrialResult(**t) for t in trials], run, meta=meta)
-    after = sum(t["success"] for t in repl.values())
-    return {"run": str(run), "method": replace, "success_before": before, "success_after": after, "checked": check}
+    return summary
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", type=Path, required=True, help="committed run folder (results.json)")
     p.add_argument("--eval", type=Path, required=True, help="re-evaluation folder (results.json)")
-    p.add_argument("--replace", required=True, help="the method whose trials are replaced")
+    p.add_argument("--replace", action="append", required=True, help="a method whose trials are replaced")
     p.add_argument("--check", action="append", default=[], help="a method that must match trial by trial")
     a = p.parse_args(argv)
     print(json.dumps(replace_method(a.run, a.eval, a.replace, a.check)))

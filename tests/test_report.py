@@ -77,8 +77,8 @@ def test_replace_method_swaps_one_method_after_an_identity_check(tmp_path):
     write_report(old, tmp_path / "run", meta=meta)
     rerun = [replace(t, success=True, length=90) if t.method == "ours" else t for t in old]
     write_report(rerun, tmp_path / "new", meta=meta)
-    out = mod.replace_method(tmp_path / "run", tmp_path / "new", "ours", ["base"])
-    assert (out["success_before"], out["success_after"]) == (9, 10)
+    out = mod.replace_method(tmp_path / "run", tmp_path / "new", ["ours"], ["base"])
+    assert (out["ours"]["success_before"], out["ours"]["success_after"]) == (9, 10)
     got = {(t.method, t.seed): t for t in load_trials(tmp_path / "run" / "results.json")}
     assert all(got[("ours", s)].length == 90 for s in range(10))
     assert [got[("base", s)] for s in range(10)] == [t for t in old if t.method == "base"]
@@ -92,3 +92,5 @@ def test_replace_method_swaps_one_method_after_an_identity_check(tmp_path):
         mod.replace_method(tmp_path / "run", tmp_path / "val", "ours", ["base"])
     with pytest.raises(ValueError, match="--check"):
         mod.replace_method(tmp_path / "run", tmp_path / "new", "ours", [])
+    with pytest.raises(ValueError, match="distinct"):
+        mod.replace_method(tmp_path / "run", tmp_path / "new", ["ours", "base"], ["base"])
