@@ -42,11 +42,11 @@ eval_vlm:                      # Table II: the reset-state set + the held-out se
     rollout: {configurations: 50, image_size: 128}
     dr: {configurations: 50, image_size: 128}
     near_post: {configurations: 50, image_size: 128}
-train_vla:                     # ours' VLA: pi_base fine-tuned on D_train, half of every batch nominal
-  preset: *vla_recipe
-  init: base
-  train: {steps: 500, lr: 3.0e-4, warmup_steps: 50}
-  data: {nominal_share: 0.5}
+train_vla:                     # ours' VLA: pi_base fine-tuned on D_train, half of every batch nominal,
+  preset: *vla_recipe          # pi_base's statistics widened to D_train's spread: under pi_base's own the
+  init: base                   # corrections are 10-2,000 sd targets and the VLA corrects 2-5x slower
+  train: {steps: 500, lr: 3.0e-4, warmup_steps: 50}   # (results/vla_learning/box_finetune_stats/)
+  data: {nominal_share: 0.5, stats: widened}
 train_peek_vlm: &peek_vlm      # PEEK on D_nominal (method peek)
   preset: configs/vlm/quickstart.yaml
   policy: native_peek_vlm
