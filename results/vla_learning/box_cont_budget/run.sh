@@ -6,12 +6,9 @@
 # R: a Box preset run (collect, train_base, augment) at pipeline seed K, e.g.
 #   topovla pipeline --config configs/pipeline/box_pickup.yaml --seed K --out R
 # Counts: python ../box_ours_val_gripfix/summarize.py $O
-set -e
-cd "$(git rev-parse --show-toplevel 2>/dev/null || echo /work/main)"
+. "$(cd "$(dirname "$0")" && pwd)/../box_val_env.sh"
 K=${K:-0}; R=${R:-/work/exp/box_fresh/seed$K}; O=${O:-/work/exp/box_cont_budget/seed$K}
 mkdir -p $O
-T=.venv/bin/topovla
-E="$T evaluate --task box_pickup --trials 20 --split val --image-size 128 --set gt_prompts.num_candidates=4 --workers 1 --videos 0"
 [ -e $O/vla_preset/checkpoints/latest ] || $T train-vla --config configs/vla/cpu.yaml \
     --data $R/collect/data $R/augment/data --output $O/vla_preset --overwrite --init-from $R/train_base \
     --set train.steps=500 --set train.lr=3.0e-4 --set train.warmup_steps=50 --set data.nominal_share=0.5 \

@@ -6,12 +6,9 @@
 # statistics widened to D_train's spread where that is larger), "data" (recomputed on D_train).
 # Box Pickup, validation split, ours-gt, 19 mismatched + 20 nominal starts.
 # R: a Box preset run (collect, train_base, augment) at pipeline seed K. Counts: python ../box_ours_val_gripfix/summarize.py $O
-set -e
-cd "$(git rev-parse --show-toplevel 2>/dev/null || echo /work/main)"
+. "$(cd "$(dirname "$0")" && pwd)/../box_val_env.sh"
 K=${K:-0}; R=${R:-/work/exp/box_fresh/seed$K}; O=${O:-/work/exp/box_finetune_stats/seed$K}
 mkdir -p $O
-T=.venv/bin/topovla
-E="$T evaluate --task box_pickup --trials 20 --split val --image-size 128 --set gt_prompts.num_candidates=4 --workers 1 --videos 0"
 for N in ${@:-widened data}; do
   [ -e $O/vla_$N/checkpoints/latest ] || $T train-vla --config configs/vla/cpu.yaml \
       --data $R/collect/data $R/augment/data --output $O/vla_$N --overwrite --init-from $R/train_base \
