@@ -22,23 +22,25 @@ import json
 import sys
 from pathlib import Path
 
-from topovla_ms.report import TrialResult, write_report
+from topovla_ms.report import TrialResult, load_trials, write_report
 
 _META = ("split", "seed_kind", "first_seed", "last_seed", "n", "task", "mismatch_prob")
 
 
-def _trials(results: dict, method: str) -> dict[int, dict]:
-    return {int(t["seed"]): t for t in results["trials"] if t["method"] == method}
+def _load(folder: Path) -> tuple[dict, list[TrialResult]]:
+    """(the run's metadata, its trials); `load_trials` raises the clear error for a missing or corrupt file."""
+    path = folder / "results.json"
+    trials = load_trials(path)
+    meta = {k: v for k, v in json.loads(path.read_text()).items() if k not in ("summaries", "analysis", "trials")}
+    return meta, trials
 
 
-def _outcome(t: dict) -> tuple:
-    return (
-        t["success"],
-        t["mismatched_start"],
-        t["reached_h_star"],
-        t["length"],
-        tuple(u["hv"] for u in t["updates"]),
-    )
+def _by_seed(trials: list[TrialResult], method: str) -> dict[int, TrialResult]:
+    return {int(t.seed): t for t in trials if t.method == method}
+
+
+def _outcome(t: TrialResult) -> tuple:
+    return (t.success, t.mismatched_start, t.reached_h_star, t.length, tuple(u["hv"] for u in t.updates))
 
 
 def replace_method(run: Path, new: Path, replace: str | list[str], check: list[str]) -> dict:
@@ -46,34 +48,35 @@ def replace_method(run: Path, new: Path, replace: str | list[str], check: list[s
     names = [replace] if isinstance(replace, str) else list(replace)
     if not names or set(names) & set(check):
         raise ValueError(f"replace {names} must be non-empty and distinct from check {check}")
-    old_r = json.loads((run / "results.json").read_text())
-    new_r = json.loads((new / "results.json").read_text())
+    if not check:
+        raise ValueError("name at least one --check method: it shows the checkpoints are the committed run's")
+    (old_meta, old), (new_meta, fresh) = _load(run), _load(new)
     for k in _META:
-        if old_r.get(k) != new_r.get(k):
-            raise ValueError(f"{k} differs: committed {old_r.get(k)!r}, re-evaluation {new_r.get(k)!r}")
-    methods = [sorted({t["method"] for t in r["trials"]}) for r in (old_r, new_r)]
+        if old_meta.get(k) != new_meta.get(k):
+            raise ValueError(f"{k} differs: committed {old_meta.get(k)!r}, re-evaluation {new_meta.get(k)!r}")
+    methods = [sorted({t.method for t in ts}) for ts in (old, fresh)]
     for name in names:
         if name not in methods[0] or name not in methods[1]:
             raise ValueError(f"{name!r} must be a method of both runs ({methods[0]} / {methods[1]})")
-    if not check:
-        raise ValueError("name at least one --check method: it shows the checkpoints are the committed run's")
     for m in check:
-        a, b = _trials(old_r, m), _trials(new_r, m)
+        a, b = _by_seed(old, m), _by_seed(fresh, m)
         if not a or set(a) != set(b):
             raise ValueError(f"check method {m!r}: the runs hold different trials ({len(a)} / {len(b)})")
         diff = [s for s in sorted(a) if _outcome(a[s]) != _outcome(b[s])]
         if diff:
             raise ValueError(f"check method {m!r} differs on seeds {diff[:10]}: not the committed checkpoints")
-    repl = {name: _trials(new_r, name) for name in names}
+    repl = {name: _by_seed(fresh, name) for name in names}
     summary = {"run": str(run), "checked": check}
     for name in names:
-        if set(repl[name]) != set(_trials(old_r, name)):
+        before = _by_seed(old, name)
+        if set(repl[name]) != set(before):
             raise ValueError(f"{name!r}: the re-evaluation holds other seeds than the committed run")
-        before = sum(t["success"] for t in _trials(old_r, name).values())
-        summary[name] = {"success_before": before, "success_after": sum(t["success"] for t in repl[name].values())}
-    trials = [repl[t["method"]][int(t["seed"])] if t["method"] in repl else t for t in old_r["trials"]]
-    meta = {k: v for k, v in old_r.items() if k not in ("summaries", "analysis", "trials")}
-    write_report([TrialResult(**t) for t in trials], run, meta=meta)
+        summary[name] = {
+            "success_before": sum(t.success for t in before.values()),
+            "success_after": sum(t.success for t in repl[name].values()),
+        }
+    trials = [repl[t.method][int(t.seed)] if t.method in repl else t for t in old]
+    write_report(trials, run, meta=old_meta)
     return summary
 
 
@@ -84,7 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--replace", action="append", required=True, help="a method whose trials are replaced")
     p.add_argument("--check", action="append", default=[], help="a method that must match trial by trial")
     a = p.parse_args(argv)
-    print(json.dumps(replace_method(a.run, a.eval, a.replace, a.check)))
+    try:
+        print(json.dumps(replace_method(a.run, a.eval, a.replace, a.check)))
+    except (FileNotFoundError, ValueError) as e:  # nothing is written before every check has passed
+        print(f"replace_method: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
