@@ -170,6 +170,40 @@ def test_hold_rotation_correction_keeps_the_wrist(box_env, tmp_path):
         A.AugmentConfig(correction_rotation="free")
 
 
+def test_idle_arm_subgoal_moves_the_other_arm_toward_its_pre_grasp(box_env, tmp_path):
+    """idle_arm=subgoal: while the right arm goes around its post, the left one heads for its pre-grasp at
+    the oracle's speed (the oracle's own mismatched-start behaviour); idle_arm=hold keeps it still."""
+    from topovla_ms.planning.oracle import CartesianControllerConfig
+
+    env = box_env
+    env.reset(seed=5, options={"mismatch": True})
+    start = A.snapshot(env)
+    target = A._subgoal_tracker(env)[2][0, 0, :3].cpu()  # the left arm's target: its pre-grasp
+    left0 = env.unwrapped.ee_poses()[0, 0, :3].cpu()
+    moved = {}
+    for mode in ("hold", "subgoal"):
+        cfg = _cfg(tmp_path, num_candidates=1, idle_arm=mode)
+        seg = A.correct_signature(
+            env, cfg, start, h_star=0, gen=torch.Generator().manual_seed(0), gripper=A.held_gripper_commands(env, None)
+        )
+        assert seg is not None, mode
+        A.restore(env, start)
+        left = [left0]
+        for a in seg.actions:
+            _, _, _, _, info = env.step(a.reshape(1, -1))
+            left.append(env.unwrapped.ee_poses()[0, 0, :3].cpu())
+        assert A._hv(info) == 0, mode
+        path = torch.stack(left)
+        moved[mode] = (path[-1] - left0).norm(), (path[-1] - target).norm(), (path[1:] - path[:-1]).norm(dim=-1).max()
+        A.restore(env, start)
+    assert moved["hold"][0] < 0.01  # held
+    d0 = (left0 - target).norm()
+    assert moved["subgoal"][1] < 0.5 * d0, (moved["subgoal"], d0)  # well on its way to the pre-grasp
+    assert moved["subgoal"][2] < CartesianControllerConfig.max_step + 0.005  # no faster than the oracle
+    with pytest.raises(ValueError, match="idle_arm"):
+        A.AugmentConfig(idle_arm="free")
+
+
 def test_held_gripper_commands_follow_the_last_action():
     a = torch.zeros(1, 14)
     a[0, 6], a[0, 13] = -0.7, 0.2  # pi_base's continuous commands: closing left, opening right

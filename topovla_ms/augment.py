@@ -39,7 +39,7 @@ from topovla_ms.config import add_set_argument, load_config, to_dict
 from topovla_ms.data.loader import GRIPPER_DIMS
 
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
-_KEY_DEFAULTS = {"correction_rotation": "planned"}  # in the dataset key only where not the default
+_KEY_DEFAULTS = {"correction_rotation": "planned", "idle_arm": "hold"}  # in the dataset key only where not the default
 
 
 # Box Pickup correction queries take 7-300 iterations (median ~20) at ~60-90 iterations/s on a quiet
@@ -72,6 +72,11 @@ class AugmentConfig:
     # orientation is the task's, TaskSpec.correction_orientation). "hold": keep the active arm's current TCP
     # orientation, goal and path, so a correction turns the wrist no more than the nominal data does.
     correction_rotation: str = "planned"
+    # The other (idle) arm during a correction. "hold": it keeps its pose. "subgoal": it moves toward its
+    # next oracle subgoal at the oracle's speed, as the oracle's own mismatched-start demonstrations do
+    # (Box Pickup: the arm on the right side heads for its pre-grasp while the other goes around its post),
+    # so a correction does not leave the arms in a pairing the lockstep nominal data never shows.
+    idle_arm: str = "hold"
     # JTRRTConfig overrides. Default: bounded by iterations (~5 s quiet), not the clock, so that D_corr
     # depends on the seed only and not on the machine's load; the 60 s wall-clock limit is a safety net.
     rrt: dict[str, Any] = field(default_factory=dict)
@@ -98,6 +103,8 @@ class AugmentConfig:
             raise ValueError(f"active_arm must be 0, 1 or None, got {self.active_arm}")
         if self.correction_rotation not in ("planned", "hold"):
             raise ValueError(f"correction_rotation must be 'planned' or 'hold', got {self.correction_rotation!r}")
+        if self.idle_arm not in ("hold", "subgoal"):
+            raise ValueError(f"idle_arm must be 'hold' or 'subgoal', got {self.idle_arm!r}")
         from topovla_ms.config import check_fields
         from topovla_ms.planning.rrt import JTRRTConfig
 
@@ -335,6 +342,7 @@ def correct_signature(
     hold = cfg.correction_rotation == "hold"
     quat = u.ee_poses()[0, arm, 3:].cpu().clone() if hold else candidate_orientation(env, arm)
     targets = candidate_targets(env, arm, cfg, gen)
+    idle_target = _subgoal_tracker(env)[2][0, 1 - arm].cpu() if cfg.idle_arm == "subgoal" else None
     # Cheap screen before planning: a target with no collision-free IK solution (inside the rack or the
     # box, out of reach) would only burn the planner's time limit. The planner itself never uses these.
     ik = solve_ik(
@@ -358,7 +366,8 @@ def correct_signature(
 
         def record(a, info, term, trunc):
             actions.append(a.detach().cpu().clone())
-            if arm_contacts(env, arm, cfg.task_default("touch_ok"), cfg.contact_tol):
+            moving = (arm,) if idle_target is None else (arm, 1 - arm)
+            if any(arm_contacts(env, m, cfg.task_default("touch_ok"), cfg.contact_tol) for m in moving):
                 touched.append(True)
 
         traj = time_parameterize(plan.path, kin, control_freq=float(u.control_freq), speed=0.2, max_ee_step=0.012)
@@ -366,7 +375,15 @@ def correct_signature(
         if hold:
             poses[:, 3:] = quat.to(poses.dtype)
         res = track_tcp_trajectory(
-            env, arm, poses, gripper=gripper, pos_tol=0.02, rot_tol=0.3, on_step=record, stop=lambda info: bool(touched)
+            env,
+            arm,
+            poses,
+            gripper=gripper,
+            pos_tol=0.02,
+            rot_tol=0.3,
+            on_step=record,
+            stop=lambda info: bool(touched),
+            other_target=idle_target,
         )
         if res.info is None or touched or not _hv_ok(res.info, h_star):
             continue

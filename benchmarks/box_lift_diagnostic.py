@@ -1,0 +1,122 @@
+"""Where does a Box Pickup policy stall? One JSON line per trial, for reading the failure without videos.
+
+    python benchmarks/box_lift_diagnostic.py --method ours-gt:VLA --seeds 100000 100020 --mismatch-prob 1.0
+
+Per trial (the evaluation's own rollout, validation seeds by default, 128 px camera): the step at which h*
+was reached, and for each arm (0 left, 1 right) the first step its TCP came within `--tol` of its
+pre-grasp point (12 cm in front of the handle) and of its insert point (through the handle), and its
+distance to the insert point at the end (points fixed at the start: a pushed box moves them), and how far
+the box was moved (largest xy shift and rise in cm, largest tilt in degrees), the first step it was
+lifted high enough, and per arm the steps its gripper was closed inside its handle (success needs both
+at once, with the box lifted and h*). A trial whose arms reach the pre-grasp but never the insert stalls in front of the
+handles; one that pushes the box knocked a handle out of the policy's reach; one whose arms reach the
+insert points at very different steps is out of the oracle's lockstep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from topovla_ms.evaluate import EvalConfig, load_method, make_env, parse_method, rollout
+from topovla_ms.planning.box_pickup_oracle import BoxPickupOracle
+
+
+def _targets(u) -> tuple[torch.Tensor, torch.Tensor]:
+    """`[2, 3]` pre-grasp and insert points of env 0, as the oracle computes them."""
+    centres = u.grasp_points()[0]
+    fwd = u.handle_target_rotation()[0][..., 2]
+    return centres - BoxPickupOracle.pre_grasp_offset * fwd, centres + BoxPickupOracle.insert_depth * fwd
+
+
+def _tilt(q: torch.Tensor) -> torch.Tensor:
+    """Angle (rad) between the body z axis of wxyz quaternions `[..., 4]` and the world z axis."""
+    w, x, y, z = q.unbind(-1)
+    return torch.arccos((1 - 2 * (x * x + y * y)).clamp(-1, 1))
+
+
+def _first(mask: torch.Tensor) -> int | None:
+    idx = torch.nonzero(mask).flatten()
+    return int(idx[0]) + 1 if len(idx) else None
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--method", required=True, help="as `topovla evaluate --method`, e.g. ours-gt:<vla>")
+    p.add_argument("--seeds", type=int, nargs=2, default=(100000, 100020), metavar=("FIRST", "END"))
+    p.add_argument("--mismatch-prob", type=float, default=1.0)
+    p.add_argument("--tol", type=float, default=0.02, help="m: how near counts as reached")
+    p.add_argument("--gt-candidates", type=int, default=4, help="ours-gt: the prompter's correction candidates")
+    args = p.parse_args()
+    spec = parse_method(args.method)
+    torch.set_num_threads(1)
+    cfg = EvalConfig(task="box_pickup", mismatch_prob=args.mismatch_prob, image_size=128)
+    env = make_env(cfg)
+    method = load_method(spec, env, {"num_candidates": args.gt_candidates})
+    u = env.unwrapped
+    prompting = [False]  # ours-gt's prompter plans by stepping the env (and restores it): not the trial's steps
+    if method.prompter is not None:
+
+        class _Flagged(type(method.prompter)):
+            def __call__(self, *a, **k):
+                prompting[0] = True
+                try:
+                    return super().__call__(*a, **k)
+                finally:
+                    prompting[0] = False
+
+        method.prompter.__class__ = _Flagged
+    for seed in range(*args.seeds):
+        tcps: list[torch.Tensor] = []
+        hvs: list[int] = []
+        targets: list[torch.Tensor] = []
+        box: list[torch.Tensor] = []
+        held: list[torch.Tensor] = []  # [2] per step: gripper closed inside its handle
+        lifted: list[bool] = []
+        step = env.step
+
+        def logged_step(action, _step=step):
+            out = _step(action)
+            if not prompting[0]:
+                if not targets:
+                    targets.extend(_targets(u))  # before the box moves
+                tcps.append(u.ee_poses()[0, :, :3].cpu().clone())
+                box.append(u.box.pose.raw_pose[0].cpu().clone())
+                held.append(out[-1]["grasp_held"][0].cpu().clone())
+                lifted.append(bool(out[-1]["is_lifted"][0]))
+                hvs.append(int(out[-1]["hv"][0]))
+            return out
+
+        env.step = logged_step
+        try:
+            (res,), _, _ = rollout(env, method, [seed])
+        finally:
+            del env.step
+        pre, ins = targets
+        bp = torch.stack(box)  # [T, 7] box poses
+        path = torch.stack(tcps)  # [T, 2, 3]
+        d_pre = (path - pre).norm(dim=-1)
+        d_ins = (path - ins).norm(dim=-1)
+        row = dict(
+            seed=seed,
+            success=res.success,
+            mismatched=res.mismatched_start,
+            steps=len(tcps),
+            h_star_step=_first(torch.tensor(hvs) == res.h_star),
+            pre_grasp_step=[_first(d_pre[:, a] < args.tol) for a in (0, 1)],
+            insert_step=[_first(d_ins[:, a] < args.tol) for a in (0, 1)],
+            insert_dist_end=[round(float(d_ins[-1, a]), 3) for a in (0, 1)],
+            insert_dist_min=[round(float(d_ins[:, a].min()), 3) for a in (0, 1)],
+            lifted_step=_first(torch.tensor(lifted)),
+            held_steps=[int(h) for h in torch.stack(held).sum(0)],
+            box_shift_cm=round(100 * float((bp[:, :2] - bp[0, :2]).norm(dim=-1).max()), 1),
+            box_rise_cm=round(100 * float((bp[:, 2] - bp[0, 2]).max()), 1),
+            box_tilt_deg=round(float(_tilt(bp[:, 3:]).max().rad2deg()), 1),
+        )
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
