@@ -45,11 +45,11 @@ eval_vlm:                      # Table II: f_hv accuracy on unseen simulator-lab
   image_size: 128
   seed: 500000
 
-train_vla:                     # ours' VLA: pi_base fine-tuned on D_train with prompts drawn, half of every batch nominal
-  preset: *vla_recipe
-  init: base
+train_vla:                     # ours' VLA: pi_base fine-tuned on D_train with prompts drawn, half of every batch nominal,
+  preset: *vla_recipe          # pi_base's statistics widened to D_train's spread (as the Box preset: under pi_base's
+  init: base                   # own the corrections are 10-2,000 sd targets; results/vla_learning/box_finetune_stats/)
   train: {steps: 300, lr: 3.0e-4, warmup_steps: 30}
-  data: {nominal_share: 0.5}
+  data: {nominal_share: 0.5, stats: widened}
 
 train_peek_vlm:                # PEEK's VLM (paths + masking points) on D_nominal
   preset: configs/vlm/quickstart.yaml

@@ -159,6 +159,7 @@ train_vla:
     draw_prompts: true
     stats_batches: 16
     nominal_share: 0.5
+    stats: widened
   init: base
 train_peek_vlm:
   policy: native_peek_vlm
