@@ -204,6 +204,21 @@ def test_idle_arm_subgoal_moves_the_other_arm_toward_its_pre_grasp(box_env, tmp_
         A.AugmentConfig(idle_arm="free")
 
 
+def test_step_toward_caps_the_idle_arm_step(box_env):
+    """The idle arm's per-step target: at most `speed` m from the TCP, with the goal's orientation; a
+    non-finite goal is refused before any step."""
+    from topovla_ms.planning.controllers import _step_toward, track_tcp_trajectory
+
+    cur = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    goal = torch.tensor([0.3, 0.4, 0.0, 0.0, 1.0, 0.0, 0.0])
+    step = _step_toward(cur, goal, 0.015)
+    assert torch.allclose(step[:3], torch.tensor([0.009, 0.012, 0.0])) and torch.equal(step[3:], goal[3:])
+    assert torch.equal(_step_toward(goal - torch.tensor([0.001, 0, 0, 0, 0, 0, 0]), goal, 0.015), goal)
+    pose = box_env.unwrapped.ee_poses()[0, 1].cpu()[None]
+    with pytest.raises(ValueError, match="other_target"):
+        track_tcp_trajectory(box_env, 1, pose, other_target=torch.full((7,), float("nan")))
+
+
 def test_held_gripper_commands_follow_the_last_action():
     a = torch.zeros(1, 14)
     a[0, 6], a[0, 13] = -0.7, 0.2  # pi_base's continuous commands: closing left, opening right
