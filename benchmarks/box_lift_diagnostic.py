@@ -80,18 +80,6 @@ def main() -> None:
     env = make_env(cfg)
     method = load_method(spec, env, {"num_candidates": args.gt_candidates})
     u = env.unwrapped
-    prompting = [False]  # ours-gt's prompter plans by stepping the env (and restores it): not the trial's steps
-    if method.prompter is not None:
-
-        class _Flagged(type(method.prompter)):
-            def __call__(self, *a, **k):
-                prompting[0] = True
-                try:
-                    return super().__call__(*a, **k)
-                finally:
-                    prompting[0] = False
-
-        method.prompter.__class__ = _Flagged
     for seed in range(*args.seeds):
         tcps: list[torch.Tensor] = []
         hvs: list[int] = []
@@ -99,25 +87,17 @@ def main() -> None:
         box: list[torch.Tensor] = []
         held: list[torch.Tensor] = []  # [2] per step: gripper closed inside its handle
         lifted: list[bool] = []
-        step = env.step
 
-        def logged_step(action, _step=step):
-            out = _step(action)
-            if not prompting[0]:
-                if not targets:
-                    targets.extend(_targets(u))  # before the box moves
-                tcps.append(u.ee_poses()[0, :, :3].cpu().clone())
-                box.append(u.box.pose.raw_pose[0].cpu().clone())
-                held.append(out[-1]["grasp_held"][0].cpu().clone())
-                lifted.append(bool(out[-1]["is_lifted"][0]))
-                hvs.append(int(out[-1]["hv"][0]))
-            return out
+        def log(env, info) -> None:
+            if not targets:
+                targets.extend(_targets(u))  # before the box moves
+            tcps.append(u.ee_poses()[0, :, :3].cpu().clone())
+            box.append(u.box.pose.raw_pose[0].cpu().clone())
+            held.append(info["grasp_held"][0].cpu().clone())
+            lifted.append(bool(info["is_lifted"][0]))
+            hvs.append(int(info["hv"][0]))
 
-        env.step = logged_step
-        try:
-            (res,), _, _ = rollout(env, method, [seed])
-        finally:
-            del env.step
+        (res,), _, _ = rollout(env, method, [seed], on_step=log)
         pre, ins = targets
         bp = torch.stack(box)  # [T, 7] box poses
         path = torch.stack(tcps)  # [T, 2, 3]

@@ -192,14 +192,14 @@ def track_tcp_trajectory(
     controller: CartesianControllerConfig | None = None,
     on_step: StepCallback | None = None,
     stop: Callable[[dict], bool] | None = None,
-    other_target: torch.Tensor | None = None,
+    other_targets: torch.Tensor | None = None,
     other_speed: float = CartesianControllerConfig.max_step,
 ) -> DriveResult:
     """Follow a time-parameterized TCP trajectory `poses [T, 7]` (one target per control step, e.g. FK
     of `rrt.time_parameterize`), then settle on the last pose for up to `settle_steps`. `gripper [2]`:
     the gripper commands to hold (default: each gripper as it is, :func:`gripper_commands`).
 
-    The other arm holds its pose, or with `other_target [7]` moves toward that pose at `other_speed` m per
+    The other arm holds its pose, or with `other_targets [7]` moves toward that pose at `other_speed` m per
     step (default: the oracle's TCP speed) -- an idle arm that keeps making the task's progress.
 
     Commanding the next pose at every step (not "go to waypoint k until within tolerance") keeps the
@@ -212,10 +212,10 @@ def track_tcp_trajectory(
         raise ValueError("poses must be a non-empty finite [T, 7] tensor")
     ctrl = CartesianController(controller or CartesianControllerConfig(max_step=0.02, max_rot_step=0.1))
     hold = u.ee_poses()[0, 1 - arm].cpu().clone()
-    if other_target is not None:
-        other_target = torch.as_tensor(other_target, dtype=torch.float32).reshape(7)
-        if not torch.isfinite(other_target).all() or other_speed <= 0:
-            raise ValueError("other_target must be a finite [7] pose and other_speed > 0")
+    if other_targets is not None:
+        other_targets = torch.as_tensor(other_targets, dtype=torch.float32).reshape(7)
+        if not torch.isfinite(other_targets).all() or other_speed <= 0:
+            raise ValueError("other_targets must be a finite [7] pose and other_speed > 0")
     grip = (
         gripper_commands(env)[0].cpu() if gripper is None else torch.as_tensor(gripper, dtype=torch.float32).reshape(2)
     )
@@ -223,8 +223,8 @@ def track_tcp_trajectory(
     info, steps, terminated = None, 0, False
     for t in range(poses.shape[0] + settle_steps):
         cur = u.ee_poses()[0].cpu()
-        if other_target is not None:
-            hold = _step_toward(cur[1 - arm], other_target, other_speed)
+        if other_targets is not None:
+            hold = _step_toward(cur[1 - arm], other_targets, other_speed)
         if (
             t >= poses.shape[0]
             and (cur[arm, :3] - poses[-1, :3]).norm() <= pos_tol

@@ -216,7 +216,7 @@ def test_step_toward_caps_the_idle_arm_step(box_env):
     assert torch.equal(_step_toward(goal - torch.tensor([0.001, 0, 0, 0, 0, 0, 0]), goal, 0.015), goal)
     pose = box_env.unwrapped.ee_poses()[0, 1].cpu()[None]
     with pytest.raises(ValueError, match="other_target"):
-        track_tcp_trajectory(box_env, 1, pose, other_target=torch.full((7,), float("nan")))
+        track_tcp_trajectory(box_env, 1, pose, other_targets=torch.full((7,), float("nan")))
 
 
 def test_held_gripper_commands_follow_the_last_action():

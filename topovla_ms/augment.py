@@ -343,6 +343,7 @@ def correct_signature(
     quat = u.ee_poses()[0, arm, 3:].cpu().clone() if hold else candidate_orientation(env, arm)
     targets = candidate_targets(env, arm, cfg, gen)
     idle_target = _subgoal_tracker(env)[2][0, 1 - arm].cpu() if cfg.idle_arm == "subgoal" else None
+    moving = (arm,) if idle_target is None else (arm, 1 - arm)  # the arms whose contacts reject a plan
     # Cheap screen before planning: a target with no collision-free IK solution (inside the rack or the
     # box, out of reach) would only burn the planner's time limit. The planner itself never uses these.
     ik = solve_ik(
@@ -366,7 +367,6 @@ def correct_signature(
 
         def record(a, info, term, trunc):
             actions.append(a.detach().cpu().clone())
-            moving = (arm,) if idle_target is None else (arm, 1 - arm)
             if any(arm_contacts(env, m, cfg.task_default("touch_ok"), cfg.contact_tol) for m in moving):
                 touched.append(True)
 
@@ -383,7 +383,7 @@ def correct_signature(
             rot_tol=0.3,
             on_step=record,
             stop=lambda info: bool(touched),
-            other_target=idle_target,
+            other_targets=idle_target,
         )
         if res.info is None or touched or not _hv_ok(res.info, h_star):
             continue

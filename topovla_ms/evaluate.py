@@ -30,7 +30,7 @@ import multiprocessing as mp
 import os
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -380,9 +380,11 @@ def rollout(
     max_steps: int | None = None,
     video_envs: int = 0,
     video_every: int = 10,
+    on_step: Callable[[Any, dict], None] | None = None,
 ) -> tuple[list[TrialResult], list[list[np.ndarray]], RolloutTimes]:
     """Run `len(seeds)` == num_envs trials to the end; returns results, video frames of the first
-    `video_envs` envs (the images the VLA saw, at its updates) and a timing breakdown."""
+    `video_envs` envs (the images the VLA saw, at its updates) and a timing breakdown. `on_step(env, info)`
+    is called after every env step of the trials (not the steps a ground-truth prompter plans with)."""
     from topovla_ms.policies import PolicyObservation
     from topovla_ms.tasks import task_name_of
 
@@ -451,6 +453,8 @@ def rollout(
             _, _, _, _, info = env.step(chunk[:, k])
             t += 1
             tm.steps += 1
+            if on_step is not None:
+                on_step(env, info)
             reached |= (info["hv"].cpu() == h_star) & info["hv_valid"].cpu()
             done_now = info["success"].cpu() & ~success
             length[done_now] = t

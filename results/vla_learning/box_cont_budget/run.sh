@@ -9,10 +9,8 @@
 . "$(cd "$(dirname "$0")" && pwd)/../box_val_env.sh"
 K=${K:-0}; R=${R:-/work/exp/box_fresh/seed$K}; O=${O:-/work/exp/box_cont_budget/seed$K}
 mkdir -p $O
-[ -e $O/vla_preset/checkpoints/latest ] || $T train-vla --config configs/vla/cpu.yaml \
-    --data $R/collect/data $R/augment/data --output $O/vla_preset --overwrite --init-from $R/train_base \
-    --set train.steps=500 --set train.lr=3.0e-4 --set train.warmup_steps=50 --set data.nominal_share=0.5 \
-    --set train.seed=$K > $O/train_preset.log 2>&1
+[ -e $O/vla_preset/checkpoints/latest ] || $FT --data $R/collect/data $R/augment/data --output $O/vla_preset \
+    --init-from $R/train_base --set train.seed=$K > $O/train_preset.log 2>&1
 for N in ${@:-budget unbounded}; do
   case $N in
     budget) ARGS="" ;;                                               # the new default: 60 steps

@@ -10,10 +10,8 @@
 K=${K:-0}; R=${R:-/work/exp/box_fresh/seed$K}; O=${O:-/work/exp/box_finetune_stats/seed$K}
 mkdir -p $O
 for N in ${@:-widened data}; do
-  [ -e $O/vla_$N/checkpoints/latest ] || $T train-vla --config configs/vla/cpu.yaml \
-      --data $R/collect/data $R/augment/data --output $O/vla_$N --overwrite --init-from $R/train_base \
-      --set train.steps=500 --set train.lr=3.0e-4 --set train.warmup_steps=50 --set data.nominal_share=0.5 \
-      --set train.seed=$K --set data.stats=$N > $O/train_$N.log 2>&1
+  [ -e $O/vla_$N/checkpoints/latest ] || $FT --data $R/collect/data $R/augment/data --output $O/vla_$N \
+      --init-from $R/train_base --set train.seed=$K --set data.stats=$N > $O/train_$N.log 2>&1
   [ -e $O/eval_mis_$N/results.json ] || $E --method ours-gt:$O/vla_$N --mismatch-prob 1.0 --out $O/eval_mis_$N > $O/eval_mis_$N.log 2>&1
   [ -e $O/eval_nom_$N/results.json ] || $E --method ours-gt:$O/vla_$N --mismatch-prob 0.0 --out $O/eval_nom_$N > $O/eval_nom_$N.log 2>&1
 done

@@ -12,10 +12,8 @@ mkdir -p $O/run
 for s in collect train_base; do [ -e $O/run/$s ] || cp -r $R/$s $O/run/$s; done
 $T pipeline --config configs/pipeline/box_pickup.yaml --seed $K --out $O/run --set augment.idle_arm=subgoal \
     --only augment > $O/augment.log 2>&1
-[ -e $O/vla/checkpoints/latest ] || $T train-vla --config configs/vla/cpu.yaml \
-    --data $O/run/collect/data $O/run/augment/data --output $O/vla --overwrite --init-from $O/run/train_base \
-    --set train.steps=500 --set train.lr=3.0e-4 --set train.warmup_steps=50 --set data.nominal_share=0.5 \
-    --set train.seed=$K --set data.stats=widened > $O/train.log 2>&1
+[ -e $O/vla/checkpoints/latest ] || $FT --data $O/run/collect/data $O/run/augment/data --output $O/vla \
+    --init-from $O/run/train_base --set train.seed=$K --set data.stats=widened > $O/train.log 2>&1
 [ -e $O/eval_mis/results.json ] || $E --method ours-gt:$O/vla --mismatch-prob 1.0 --out $O/eval_mis > $O/eval_mis.log 2>&1
 [ -e $O/eval_nom/results.json ] || $E --method ours-gt:$O/vla --mismatch-prob 0.0 --out $O/eval_nom > $O/eval_nom.log 2>&1
 echo done > $O/done.txt
