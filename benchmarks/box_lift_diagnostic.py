@@ -70,11 +70,20 @@ def main() -> None:
     args = p.parse_args()
     if args.summarize:
         for path in args.summarize:
-            print(summarize(path))
+            try:
+                print(summarize(path))
+            except (OSError, ValueError, KeyError) as e:  # missing, unreadable or not a diagnostic file
+                p.error(f"--summarize {path}: {e!r}")
         return
     if not args.method:
         p.error("--method is required (or --summarize)")
-    spec = parse_method(args.method)
+    if args.seeds[0] >= args.seeds[1]:
+        p.error(f"--seeds FIRST END needs FIRST < END, got {args.seeds}")
+    try:
+        spec = parse_method(args.method)
+        spec.check_checkpoints()
+    except (OSError, ValueError) as e:
+        p.error(str(e))
     torch.set_num_threads(1)
     cfg = EvalConfig(task="box_pickup", mismatch_prob=args.mismatch_prob, image_size=128)
     env = make_env(cfg)
