@@ -39,7 +39,12 @@ from topovla_ms.config import add_set_argument, load_config, to_dict
 from topovla_ms.data.loader import GRIPPER_DIMS
 
 _NOT_IN_KEY = ("episodes", "out", "resume", "progress", "torch_threads")
-_KEY_DEFAULTS = {"correction_rotation": "planned", "idle_arm": "hold"}  # in the dataset key only where not the default
+_KEY_DEFAULTS = {
+    "correction_rotation": "planned",
+    "idle_arm": "hold",
+    "continue_to": "subgoal",
+    "tail_steps": 150,
+}  # in the dataset key only where not the default
 
 
 # Box Pickup correction queries take 7-300 iterations (median ~20) at ~60-90 iterations/s on a quiet
@@ -84,6 +89,15 @@ class AugmentConfig:
     # different count changes float rounding, and closed-loop rollouts amplify it); 1 is also fastest here.
     torch_threads: int = 1
     continue_steps: int = 60
+    # How far a D_cont episode goes. "subgoal" (the paper's ContinueTask): to the next subgoal. "end": on
+    # from there with the task's scripted oracle to its end (both arms in lockstep through the rest of the
+    # script), kept only where the task succeeds; the frames past the subgoal are unprompted, as the
+    # ground-truth prompter leaves them. Why: a correction's D_cont ends before any of the task's later
+    # phases, so the only examples of them start from nominal pairings of the arms (Box Pickup: lifts
+    # after a correction fail with one arm in its handle and the other short of its own). Where pi_base
+    # reaches the subgoal itself there is no D_cont episode either way.
+    continue_to: str = "subgoal"
+    tail_steps: int = 150  # cap on the oracle's steps past the subgoal (continue_to: end)
     max_corrections_per_episode: int = 3
     mismatch_prob: float = 0.5  # tasks with mismatched starts (TaskSpec.mismatched_starts): P(h^v_0 != h*)
     image_size: tuple[int, int] = (224, 224)
@@ -105,6 +119,10 @@ class AugmentConfig:
             raise ValueError(f"correction_rotation must be 'planned' or 'hold', got {self.correction_rotation!r}")
         if self.idle_arm not in ("hold", "subgoal"):
             raise ValueError(f"idle_arm must be 'hold' or 'subgoal', got {self.idle_arm!r}")
+        if self.continue_to not in ("subgoal", "end"):
+            raise ValueError(f"continue_to must be 'subgoal' or 'end', got {self.continue_to!r}")
+        if self.continue_steps < 1 or self.tail_steps < 1:
+            raise ValueError("continue_steps >= 1 and tail_steps >= 1 required")
         from topovla_ms.config import check_fields
         from topovla_ms.planning.rrt import JTRRTConfig
 
@@ -307,6 +325,7 @@ class Segment:
     tcp_path: torch.Tensor  # [T + 1, 3] of the prompted arm
     final_info: dict
     subgoal: torch.Tensor | None = None  # [3] continuation target of the prompted arm
+    prompt_steps: int | None = None  # actions drawn with the segment's prompt (None: all); the rest unprompted
 
     @property
     def ee_length(self) -> float:
@@ -456,8 +475,44 @@ def continue_task(
     )
     ok = reached() and all(kept_flags) and res.info is not None
     seg = Segment(actions, res.tcp_path, res.info, subgoal=targets[0, arm, :3].cpu()) if ok else None
+    if seg is not None and cfg.continue_to == "end":
+        seg = _oracle_tail(env, cfg, seg, h_star)
     restore(env, x_plus)
     return ("fallback" if ok else "failed"), seg
+
+
+def continuation_goal(env, seg: Segment, h_star: int) -> Callable[[dict], bool]:
+    """What a recorded continuation must end in, from the state it starts at (call before replaying): h*
+    and the next subgoal reached, or for one continued to the task's end (`continue_to: end`) h* and the
+    task's success."""
+    if seg.prompt_steps is not None:
+        return lambda inf: _hv_ok(inf, h_star) and bool(torch.as_tensor(inf["success"]).all())
+    tracker, idx, targets, _ = _subgoal_tracker(env)
+    return lambda inf: _hv_ok(inf, h_star) and bool(tracker.reached(env, idx, targets).all())
+
+
+def _oracle_tail(env, cfg: AugmentConfig, seg: Segment, h_star: int) -> Segment | None:
+    """`seg` (just executed, at its subgoal) extended by the task's scripted oracle to its end: both arms
+    through the rest of the script. None unless the task succeeds with h* kept throughout."""
+    from topovla_ms.planning.oracle import make_oracle
+
+    u = env.unwrapped
+    arm = cfg.task_default("active_arm")
+    oracle = make_oracle(env)
+    oracle.reset(env)
+    actions, path, info = list(seg.actions), [seg.tcp_path], seg.final_info
+    for _ in range(cfg.tail_steps):
+        a = oracle.act(env)
+        _, _, term, trunc, info = env.step(a)
+        actions.append(a.detach().cpu().clone())
+        path.append(u.ee_poses()[0, arm, :3].cpu()[None])
+        if not _hv_ok(info, h_star):
+            return None
+        if bool(torch.as_tensor(info["success"]).all()) or bool(torch.as_tensor(term).any()):
+            break
+    if not bool(torch.as_tensor(info["success"]).all()):
+        return None
+    return Segment(actions, torch.cat(path), info, subgoal=seg.subgoal, prompt_steps=len(seg.actions))
 
 
 def record_segment(
@@ -490,12 +545,16 @@ def record_segment(
     rec.start(info, episode_info=[episode_info])
     cam = Camera.from_params({k: v[0].cpu() for k, v in u.scene_camera_params().items()}, cfg.image_size)
     arm = cfg.task_default("active_arm")
+    prompted = len(seg.actions) if seg.prompt_steps is None else seg.prompt_steps
     for t, a in enumerate(seg.actions):
-        if kind == PromptKind.CORRECTION:
+        if t >= prompted:
+            rec.annotate(prompt_kind=int(PromptKind.NONE))
+        elif kind == PromptKind.CORRECTION:
             w = correction_waypoints(seg.tcp_path[t:], cam, wcfg)
+            rec.annotate(waypoints=[w], prompt_kind=int(kind))
         else:
             w = continuation_waypoints(u.ee_poses()[0, arm, :3].cpu(), seg.subgoal, cam, wcfg)
-        rec.annotate(waypoints=[w], prompt_kind=int(kind))
+            rec.annotate(waypoints=[w], prompt_kind=int(kind))
         _, _, term, trunc, info = env.step(a.to(u.device))
         marked = dict(info)
         marked["success"] = torch.tensor([goal_ok(info)])  # the segment's own goal, see module docstring
@@ -620,8 +679,7 @@ def _run_instance(
                         elif cseg is None:
                             counts.continuations_failed += 1
                         else:
-                            tracker, idx, targets, _ = _subgoal_tracker(env)
-                            reach = lambda inf: _hv_ok(inf, h_star) and bool(tracker.reached(env, idx, targets).all())
+                            subgoal = int(_subgoal_tracker(env)[1][0])
                             cep = record_segment(
                                 env,
                                 cseg,
@@ -629,8 +687,8 @@ def _run_instance(
                                 cfg,
                                 source="continuation",
                                 h_star=h_star,
-                                goal_ok=reach,
-                                episode_info={**meta, "subgoal": int(idx[0])},
+                                goal_ok=continuation_goal(env, cseg, h_star),
+                                episode_info={**meta, "subgoal": subgoal},
                             )
                             if cep is None:
                                 counts.continuations_failed += 1

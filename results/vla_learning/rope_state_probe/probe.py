@@ -33,8 +33,8 @@ CHUNK = 10
 ROPE = TopoRopePullingEnv.rope_config
 
 
-def load(data: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    xs, ys = [], []
+def load(data: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    xs, ys, lengths = [], [], []
     for f in sorted(data.glob("ep_*.h5")):
         with h5py.File(f) as h:
             t = h["traj_0"]
@@ -52,20 +52,23 @@ def load(data: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor]:
             y = np.stack([pad[i : i + CHUNK] for i in range(n)]).reshape(n, -1)
             xs.append(x)
             ys.append(y)
-    return torch.from_numpy(np.concatenate(xs)).float(), torch.from_numpy(np.concatenate(ys)).float()
+            lengths.append(n)
+    return torch.from_numpy(np.concatenate(xs)).float(), torch.from_numpy(np.concatenate(ys)).float(), lengths
 
 
-def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
     """Oracle demonstrations, states only (no rendering): features and chunk targets as `load` makes them."""
     from topovla_ms.planning.oracle import make_oracle
     from topovla_ms.tasks import make_env
 
     if cache.is_file():
         z = np.load(cache)
-        return torch.from_numpy(z["x"]), torch.from_numpy(z["y"])
+        if "lengths" not in z:
+            raise SystemExit(f"{cache} predates episode lengths (needed by --history): delete it to re-collect")
+        return torch.from_numpy(z["x"]), torch.from_numpy(z["y"]), z["lengths"].tolist()
     env = make_env("rope_pulling", num_envs=1, obs_mode="none", sim_backend="physx_cpu")
     u = env.unwrapped
-    xs, ys, ok = [], [], 0
+    xs, ys, lengths, ok = [], [], [], 0
     for seed in range(n):
         env.reset(seed=seed)
         oracle = make_oracle(env)
@@ -87,10 +90,11 @@ def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tens
         pad = np.concatenate([act, np.repeat(act[-1:], CHUNK, 0)], 0)
         xs.append(torch.stack(fx).numpy())
         ys.append(np.stack([pad[i : i + CHUNK] for i in range(len(act))]).reshape(len(act), -1))
+        lengths.append(len(act))
         print(f"demo {seed}: {len(act)} steps ({ok} successful)", flush=True)
     x, y = np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
-    np.savez(cache, x=x, y=y, demonstrations=ok)
-    return torch.from_numpy(x), torch.from_numpy(y)
+    np.savez(cache, x=x, y=y, demonstrations=ok, lengths=np.array(lengths))
+    return torch.from_numpy(x), torch.from_numpy(y), lengths
 
 
 def features(u, points: bool) -> torch.Tensor:
@@ -98,6 +102,33 @@ def features(u, points: bool) -> torch.Tensor:
     if points:
         f.append(u.rope.centreline().reshape(u.num_envs, -1).float())
     return torch.cat(f, 1).cpu()
+
+
+STATE = 32
+"""The robot-state part of the features (both arms' joints and TCP poses); the history repeats it."""
+
+
+def with_context(x: torch.Tensor, y: torch.Tensor, lengths: list[int], history: int, stride: int, prev_action: bool):
+    """Append the robot state `stride`, 2 `stride`, .. `history` x `stride` steps back (clamped at the episode's
+    first frame) and the previous action (zeros at the first frame): what a single frame does not show of
+    the pull cycle's phase (opening or closing, rising or descending)."""
+    if not history and not prev_action:
+        return x
+    out, start = [], 0
+    for n in lengths:
+        xe, ye = x[start : start + n], y[start : start + n]
+        t = torch.arange(n)
+        parts = [xe]
+        for j in range(1, history + 1):
+            parts.append(xe[(t - j * stride).clamp_min(0), :STATE])
+        if prev_action:
+            prev = torch.cat([torch.zeros(1, 14), ye[:-1, :14]])
+            parts.append(prev)
+        out.append(torch.cat(parts, 1))
+        start += n
+    if start != len(x):
+        raise ValueError(f"episode lengths sum to {start}, the features have {len(x)} rows")
+    return torch.cat(out)
 
 
 def main() -> None:
@@ -110,6 +141,9 @@ def main() -> None:
     p.add_argument("--execute", type=int, default=5, help="actions run per predicted chunk")
     p.add_argument("--no-points", action="store_true", help="robot state + goal only (the rope unseen)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--history", type=int, default=0, help="past robot states appended to the input")
+    p.add_argument("--stride", type=int, default=5, help="steps between the past states")
+    p.add_argument("--prev-action", action="store_true", help="append the previously executed action")
     p.add_argument("--eval-only", action="store_true", help="load OUT/probe.pt instead of training")
     a = p.parse_args()
     if not a.collect and (a.data is None or not any(a.data.glob("ep_*.h5"))):
@@ -122,11 +156,14 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
 
     if a.collect:
-        x, y = collect(a.collect, a.out.parent / f"demos_{a.collect}{'' if points else '_nopoints'}.npz", points)
+        x, y, lengths = collect(
+            a.collect, a.out.parent / f"demos_{a.collect}{'' if points else '_nopoints'}.npz", points
+        )
         n_demos = int(np.load(a.out.parent / f"demos_{a.collect}{'' if points else '_nopoints'}.npz")["demonstrations"])
     else:
-        x, y = load(a.data, points)
+        x, y, lengths = load(a.data, points)
         n_demos = len(list(a.data.glob("ep_*.h5")))
+    x = with_context(x, y, lengths, a.history, a.stride, a.prev_action)
     xm, xs = x.mean(0), x.std(0).clamp_min(1e-3)
     ym, ys = y.mean(0), y.std(0).clamp_min(1e-3)
     xn, yn = (x - xm) / xs, (y - ym) / ys
@@ -170,11 +207,16 @@ def main() -> None:
         closed = torch.zeros(2, dtype=torch.bool)
         grasps = []
         blown_up = False
+        past = [features(u, points)[0, :STATE]]  # robot state after every executed step, for --history
+        prev = torch.zeros(14)
         while steps < 500 and not ok:
             f = features(u, points)
             if not torch.isfinite(f).all():  # the rope's sim state blew up (a failure, counted as such)
                 blown_up = True
                 break
+            ctx = [past[max(len(past) - 1 - j * a.stride, 0)] for j in range(1, a.history + 1)]
+            ctx += [prev] if a.prev_action else []
+            f = torch.cat([f, *(c[None] for c in ctx)], 1)
             with torch.no_grad():
                 chunk = (net((f - xm) / xs) * ys + ym).reshape(CHUNK, 14)
             for act in chunk[: a.execute]:
@@ -188,6 +230,8 @@ def main() -> None:
                 closed = now
                 _, _, _, _, info = env.step(act[None])
                 steps += 1
+                past.append(u.robot_state().float().cpu()[0])
+                prev = act
                 dmin = min(dmin, float(info["tip_to_goal"]))
                 ok = bool(info["success"])
                 if ok or steps >= 500:
@@ -202,6 +246,9 @@ def main() -> None:
         frames=len(x),
         steps=a.steps,
         execute=a.execute,
+        history=a.history,
+        stride=a.stride,
+        prev_action=a.prev_action,
         train_s=round(train_s, 1),
         split="val",
         trials=a.trials,
