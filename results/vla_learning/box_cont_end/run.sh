@@ -5,11 +5,12 @@
 # ../box_idle_arm/run.sh) and ours-gt on validation seeds 100000-100019, 19 mismatched + 20 nominal starts.
 # R: a Box preset run at pipeline seed K with collect and train_base (copied here; augment is re-run with
 # the option). Counts: python ../box_ours_val_gripfix/summarize.py $O
+# X: more augment options, e.g. X="--set augment.idle_arm=subgoal" O=/work/exp/box_cont_end_idle/seed$K
 . "$(cd "$(dirname "$0")" && pwd)/../box_val_env.sh"
 K=${K:-0}; R=${R:-/work/exp/box_fresh/seed$K}; O=${O:-/work/exp/box_cont_end/seed$K}
 mkdir -p $O/run
 for s in collect train_base; do [ -e $O/run/$s ] || cp -r $R/$s $O/run/$s; done
-$T pipeline --config configs/pipeline/box_pickup.yaml --seed $K --out $O/run --set augment.continue_to=end \
+$T pipeline --config configs/pipeline/box_pickup.yaml --seed $K --out $O/run --set augment.continue_to=end ${X:-} \
     --only augment > $O/augment.log 2>&1
 [ -e $O/vla/checkpoints/latest ] || $FT --data $O/run/collect/data $O/run/augment/data --output $O/vla \
     --init-from $O/run/train_base --set train.seed=$K --set data.stats=widened > $O/train.log 2>&1
