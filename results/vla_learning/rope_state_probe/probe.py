@@ -66,10 +66,22 @@ def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tens
         if "lengths" not in z:
             raise SystemExit(f"{cache} predates episode lengths (needed by --history): delete it to re-collect")
         return torch.from_numpy(z["x"]), torch.from_numpy(z["y"]), z["lengths"].tolist()
+    # a smaller cache of the same kind (seeds 0..m-1) is extended, not re-collected
+    tag = cache.name.removeprefix(f"demos_{n}")
+    sizes = [(f.name[6:].removesuffix(tag), f) for f in cache.parent.glob(f"demos_*{tag}")]
+    smaller = sorted((int(m), f) for m, f in sizes if m.isdigit() and int(m) < n)
+    xs, ys, lengths, ok, first = [], [], [], 0, 0
+    if smaller:
+        first, f = smaller[-1]
+        z = np.load(f)
+        if "lengths" in z:
+            xs, ys, lengths, ok = [z["x"]], [z["y"]], z["lengths"].tolist(), int(z["demonstrations"])
+            print(f"extending {f.name}: seeds {first}..{n - 1}", flush=True)
+        else:
+            first = 0
     env = make_env("rope_pulling", num_envs=1, obs_mode="none", sim_backend="physx_cpu")
     u = env.unwrapped
-    xs, ys, lengths, ok = [], [], [], 0
-    for seed in range(n):
+    for seed in range(first, n):
         env.reset(seed=seed)
         oracle = make_oracle(env)
         oracle.reset(env)
