@@ -12,3 +12,6 @@ run exec10
 run hist2_s10 --history 2 --stride 10
 run prevact --prev-action
 run hist2_s10_prevact --history 2 --stride 10 --prev-action
+# twice the demonstrations (seeds 0-319; the 160-demonstration cache is extended), no history
+[ -e $O/d320_exec10/summary.json ] || .venv/bin/python results/vla_learning/rope_state_probe/probe.py --collect 320 \
+    --trials 30 --execute 10 --out $O/d320_exec10 > $O/d320_exec10.log 2>&1
