@@ -101,20 +101,24 @@ def test_corrections_depend_on_the_seed_not_the_clock(box_env, tmp_path, monkeyp
     assert clock_bounded is None  # a clock-bounded planner's outcome is the machine's load's
 
 
-def test_continuation_fallback_reaches_subgoal(box_env, tmp_path, monkeypatch):
-    cfg = _cfg(tmp_path, continue_steps=70)
-    env = box_env
+def _fallback_continuation(env, cfg, monkeypatch):
+    """ContinueTask from a nominal start with a base policy that does nothing (it never reaches the
+    subgoal, so the IK fallback must), recorded as the driver records it: (segment, episode)."""
     env.reset(seed=7, options={"mismatch": False})
     x_plus = A.snapshot(env)
     base = A.BasePolicy(cfg, env, torch.Generator().manual_seed(0))
-    # a base policy that does nothing never reaches the subgoal, so the IK fallback must
     monkeypatch.setattr(A.BasePolicy, "action", lambda self, env: torch.zeros(1, 14))
     outcome, seg = A.continue_task(env, cfg, base, x_plus, h_star=0)
     assert outcome == "fallback" and seg is not None
-    tracker, idx, targets, _ = A._subgoal_tracker(env)
-    reach = lambda inf: A._hv_ok(inf, 0) and bool(tracker.reached(env, idx, targets).all())
-    ep = A.record_segment(env, seg, x_plus, cfg, source="continuation", h_star=0, goal_ok=reach, episode_info={})
+    goal = A.continuation_goal(env, seg, 0)
+    ep = A.record_segment(env, seg, x_plus, cfg, source="continuation", h_star=0, goal_ok=goal, episode_info={})
     assert ep is not None and ep.is_success and ep.source == "continuation"
+    return seg, ep
+
+
+def test_continuation_fallback_reaches_subgoal(box_env, tmp_path, monkeypatch):
+    seg, ep = _fallback_continuation(box_env, _cfg(tmp_path, continue_steps=70), monkeypatch)
+    assert seg.prompt_steps is None
     assert (ep.prompt_kind[:-1] == 2).all() and (ep.hv == 0).all()
 
 
@@ -122,19 +126,8 @@ def test_continuation_to_the_end_lifts_with_both_arms(box_env, tmp_path, monkeyp
     """continue_to=end: the fallback to the next subgoal (prompted), then the oracle through insert, close
     and lift with both arms (unprompted frames); the episode ends with the box lifted."""
     cfg = _cfg(tmp_path, continue_steps=70, continue_to="end")
-    env = box_env
-    env.reset(seed=7, options={"mismatch": False})
-    x_plus = A.snapshot(env)
-    base = A.BasePolicy(cfg, env, torch.Generator().manual_seed(0))
-    monkeypatch.setattr(A.BasePolicy, "action", lambda self, env: torch.zeros(1, 14))
-    outcome, seg = A.continue_task(env, cfg, base, x_plus, h_star=0)
-    assert outcome == "fallback" and seg is not None
+    seg, ep = _fallback_continuation(box_env, cfg, monkeypatch)
     assert 0 < seg.prompt_steps < len(seg.actions) and seg.final_info["success"].all()
-    ep = A.record_segment(
-        env, seg, x_plus, cfg, source="continuation", h_star=0,
-        goal_ok=A.continuation_goal(env, seg, 0), episode_info={},
-    )  # fmt: skip
-    assert ep is not None and ep.is_success
     n = seg.prompt_steps
     assert (ep.prompt_kind[:n] == 2).all() and (ep.prompt_kind[n:-1] == 0).all() and (ep.waypoints_len[n:] == 0).all()
     tcp = torch.as_tensor(ep.state[:, 18:21]), torch.as_tensor(ep.state[:, 25:28])  # left, right TCP xyz
@@ -142,7 +135,7 @@ def test_continuation_to_the_end_lifts_with_both_arms(box_env, tmp_path, monkeyp
         assert float(p[-1, 2] - p[n, 2]) > 0.05
     # a tail that does not end in the task's success is not kept
     monkeypatch.setattr(A, "_hv_ok", lambda info, h: False)
-    assert A._oracle_tail(env, cfg, seg, 0) is None
+    assert A._oracle_tail(box_env, cfg, seg, 0) is None
     with pytest.raises(ValueError, match="continue_to"):
         A.AugmentConfig(continue_to="goal")
 

@@ -12,8 +12,5 @@ mkdir -p $O/run
 for s in collect train_base; do [ -e $O/run/$s ] || cp -r $R/$s $O/run/$s; done
 $T pipeline --config configs/pipeline/box_pickup.yaml --seed $K --out $O/run --set augment.idle_arm=subgoal \
     --only augment > $O/augment.log 2>&1
-[ -e $O/vla/checkpoints/latest ] || $FT --data $O/run/collect/data $O/run/augment/data --output $O/vla \
-    --init-from $O/run/train_base --set train.seed=$K --set data.stats=widened > $O/train.log 2>&1
-[ -e $O/eval_mis/results.json ] || $E --method ours-gt:$O/vla --mismatch-prob 1.0 --out $O/eval_mis > $O/eval_mis.log 2>&1
-[ -e $O/eval_nom/results.json ] || $E --method ours-gt:$O/vla --mismatch-prob 0.0 --out $O/eval_nom > $O/eval_nom.log 2>&1
+ft_eval $O $O/run $K $O/run/augment/data
 echo done > $O/done.txt

@@ -6,9 +6,5 @@
 K=${K:-0}; R=${R:-/work/exp/box_fresh/seed$K}; O=${O:-/work/exp/box_idle_arm/seed$K}
 for V in ${@:-hold subgoal}; do
   A=$R/augment/data; [ $V = subgoal ] && A=$O/run/augment/data
-  D=$O/${V}_r2; mkdir -p $D
-  [ -e $D/vla/checkpoints/latest ] || $FT --data $R/collect/data $A --output $D/vla --init-from $R/train_base \
-      --set train.seed=$((K + 10)) --set data.stats=widened > $D/train.log 2>&1
-  [ -e $D/eval_mis/results.json ] || $E --method ours-gt:$D/vla --mismatch-prob 1.0 --out $D/eval_mis > $D/eval_mis.log 2>&1
-  [ -e $D/eval_nom/results.json ] || $E --method ours-gt:$D/vla --mismatch-prob 0.0 --out $D/eval_nom > $D/eval_nom.log 2>&1
+  ft_eval $O/${V}_r2 $R $((K + 10)) $A
 done
