@@ -160,6 +160,8 @@ def main() -> None:
     a = p.parse_args()
     if not a.collect and (a.data is None or not any(a.data.glob("ep_*.h5"))):
         p.error(f"--data must be a dataset folder with ep_*.h5 episodes (got {a.data}), or pass --collect N")
+    if a.history < 0 or a.stride < 1 or a.execute < 1 or a.execute > CHUNK:
+        p.error(f"--history >= 0, --stride >= 1 and 1 <= --execute <= {CHUNK} required")
     if a.eval_only and not (a.out / "probe.pt").is_file():
         p.error(f"--eval-only needs {a.out / 'probe.pt'} from an earlier run")
     torch.manual_seed(a.seed)
