@@ -110,7 +110,7 @@ def _fallback_continuation(env, cfg, monkeypatch):
     monkeypatch.setattr(A.BasePolicy, "action", lambda self, env: torch.zeros(1, 14))
     outcome, seg = A.continue_task(env, cfg, base, x_plus, h_star=0)
     assert outcome == "fallback" and seg is not None
-    goal = A.continuation_goal(env, seg, 0)
+    goal, _ = A.continuation_goal(env, seg, 0)
     ep = A.record_segment(env, seg, x_plus, cfg, source="continuation", h_star=0, goal_ok=goal, episode_info={})
     assert ep is not None and ep.is_success and ep.source == "continuation"
     return seg, ep

@@ -481,14 +481,14 @@ def continue_task(
     return ("fallback" if ok else "failed"), seg
 
 
-def continuation_goal(env, seg: Segment, h_star: int) -> Callable[[dict], bool]:
+def continuation_goal(env, seg: Segment, h_star: int) -> tuple[Callable[[dict], bool], int]:
     """What a recorded continuation must end in, from the state it starts at (call before replaying): h*
     and the next subgoal reached, or for one continued to the task's end (`continue_to: end`) h* and the
-    task's success."""
-    if seg.prompt_steps is not None:
-        return lambda inf: _hv_ok(inf, h_star) and bool(torch.as_tensor(inf["success"]).all())
+    task's success; and the index of that next subgoal."""
     tracker, idx, targets, _ = _subgoal_tracker(env)
-    return lambda inf: _hv_ok(inf, h_star) and bool(tracker.reached(env, idx, targets).all())
+    if seg.prompt_steps is not None:
+        return (lambda inf: _hv_ok(inf, h_star) and bool(torch.as_tensor(inf["success"]).all())), int(idx[0])
+    return (lambda inf: _hv_ok(inf, h_star) and bool(tracker.reached(env, idx, targets).all())), int(idx[0])
 
 
 def _oracle_tail(env, cfg: AugmentConfig, seg: Segment, h_star: int) -> Segment | None:
@@ -679,7 +679,7 @@ def _run_instance(
                         elif cseg is None:
                             counts.continuations_failed += 1
                         else:
-                            subgoal = int(_subgoal_tracker(env)[1][0])
+                            goal, subgoal = continuation_goal(env, cseg, h_star)
                             cep = record_segment(
                                 env,
                                 cseg,
@@ -687,7 +687,7 @@ def _run_instance(
                                 cfg,
                                 source="continuation",
                                 h_star=h_star,
-                                goal_ok=continuation_goal(env, cseg, h_star),
+                                goal_ok=goal,
                                 episode_info={**meta, "subgoal": subgoal},
                             )
                             if cep is None:
