@@ -28,6 +28,7 @@ augment:                       # Algorithm 1 with pi_base: D_corr and D_cont
   perturb_every: 20
   max_corrections_per_episode: 2
   num_candidates: 4
+  continue_to: end             # as the Box preset: continuations go on with the oracle to the task's end
 
 train_vlm:                     # f_hv and f_way on D_nominal + D_corr + D_cont
   preset: configs/vlm/quickstart.yaml

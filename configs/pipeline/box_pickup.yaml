@@ -28,6 +28,9 @@ augment:                       # Algorithm 1 with pi_base: D_corr and D_cont
   perturb_every: 20
   max_corrections_per_episode: 2
   num_candidates: 4
+  continue_to: end             # continuations go on with the oracle to the task's end: ours-gt lifted after a
+                               # correction on 70/114 validation starts vs 45/114 with `subgoal`
+                               # (results/vla_learning/box_cont_end/)
 train_vlm:                     # the extended recipe: D_train + simulator-labelled configurations
   preset: configs/vlm/quickstart.yaml
   train: {steps: 1000}

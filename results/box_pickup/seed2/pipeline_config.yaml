@@ -67,6 +67,7 @@ augment:
   perturb_every: 20
   max_corrections_per_episode: 2
   num_candidates: 4
+  continue_to: end
 train_vlm:
   policy: native_vlm
   model:
