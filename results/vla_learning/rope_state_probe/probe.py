@@ -24,6 +24,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from reactive import ReactiveRopeExpert  # this folder: on sys.path for the scripts here
 from torch import nn
 
 from topovla_ms.tasks.rope import chain_centreline
@@ -47,17 +48,18 @@ def load(data: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor, list[int
                 line = chain_centreline(rope[:, :7], rope[:, 13 : 13 + ROPE.num_joints], ROPE)
                 feats.append(line.reshape(n, -1).numpy())
             x = np.concatenate(feats, 1)
-            # chunk targets, padded with the last action (the episode's end holds still)
-            pad = np.concatenate([act, np.repeat(act[-1:], CHUNK, 0)], 0)
-            y = np.stack([pad[i : i + CHUNK] for i in range(n)]).reshape(n, -1)
+            y = chunk_targets(act)
             xs.append(x)
             ys.append(y)
             lengths.append(n)
     return torch.from_numpy(np.concatenate(xs)).float(), torch.from_numpy(np.concatenate(ys)).float(), lengths
 
 
-def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-    """Oracle demonstrations, states only (no rendering): features and chunk targets as `load` makes them."""
+def collect(n: int, cache: Path, points: bool, expert: str = "oracle") -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """Oracle demonstrations, states only (no rendering): features and chunk targets as `load` makes them.
+
+    `expert="reactive"` records `reactive.ReactiveRopeExpert` (a function of the state) instead of the
+    scripted oracle."""
     from topovla_ms.planning.oracle import make_oracle
     from topovla_ms.tasks import make_env
 
@@ -83,7 +85,7 @@ def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tens
     u = env.unwrapped
     for seed in range(first, n):
         env.reset(seed=seed)
-        oracle = make_oracle(env)
+        oracle = make_oracle(env) if expert == "oracle" else ReactiveRopeExpert()
         oracle.reset(env)
         fx, acts, success = [], [], False
         for _ in range(500):
@@ -99,9 +101,8 @@ def collect(n: int, cache: Path, points: bool) -> tuple[torch.Tensor, torch.Tens
             continue
         ok += 1
         act = torch.stack(acts).numpy()
-        pad = np.concatenate([act, np.repeat(act[-1:], CHUNK, 0)], 0)
         xs.append(torch.stack(fx).numpy())
-        ys.append(np.stack([pad[i : i + CHUNK] for i in range(len(act))]).reshape(len(act), -1))
+        ys.append(chunk_targets(act))
         lengths.append(len(act))
         print(f"demo {seed}: {len(act)} steps ({ok} successful)", flush=True)
     x, y = np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
@@ -143,11 +144,152 @@ def with_context(x: torch.Tensor, y: torch.Tensor, lengths: list[int], history: 
     return torch.cat(out)
 
 
+class Stats:
+    """Per-dimension normalisation of the features and the chunk targets (fixed by the first data set)."""
+
+    def __init__(self, xm, xs, ym, ys):
+        self.xm, self.xs, self.ym, self.ys = xm, xs, ym, ys
+
+    @classmethod
+    def of(cls, x: torch.Tensor, y: torch.Tensor) -> Stats:
+        return cls(x.mean(0), x.std(0).clamp_min(1e-3), y.mean(0), y.std(0).clamp_min(1e-3))
+
+    def normalise(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return (x - self.xm) / self.xs, (y - self.ym) / self.ys
+
+
+def make_net(d_in: int, d_out: int) -> nn.Module:
+    return nn.Sequential(
+        nn.Linear(d_in, 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
+        nn.Linear(512, 512), nn.GELU(), nn.Linear(512, d_out),
+    )  # fmt: skip
+
+
+def fit(net: nn.Module, xn: torch.Tensor, yn: torch.Tensor, steps: int, lr: float = 1e-3) -> tuple[torch.Tensor, float]:
+    """MSE regression of the normalised chunks, AdamW + cosine schedule; (last loss, seconds)."""
+    net.train()
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    t0 = time.time()
+    loss = torch.tensor(float("nan"))
+    for step in range(steps):
+        idx = torch.randint(0, len(xn), (256,))
+        xb = xn[idx] + 0.05 * torch.randn_like(xn[idx])  # small input noise: the rollouts drift off the demos
+        loss = nn.functional.mse_loss(net(xb), yn[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 2000 == 0 or step == steps - 1:
+            print(f"step {step} loss {loss.item():.4f}", flush=True)
+    net.eval()
+    return loss, time.time() - t0
+
+
+class Policy:
+    """The probe's receding-horizon controller: a chunk from the features, its first `execute` actions run."""
+
+    def __init__(self, net, stats: Stats, points: bool, execute: int, history=0, stride=5, prev_action=False):
+        self.net, self.stats, self.points, self.execute = net, stats, points, execute
+        self.history, self.stride, self.prev_action = history, stride, prev_action
+
+    def chunk(self, f: torch.Tensor, past: list[torch.Tensor], prev: torch.Tensor) -> torch.Tensor:
+        ctx = [past[max(len(past) - 1 - j * self.stride, 0)] for j in range(1, self.history + 1)]
+        ctx += [prev] if self.prev_action else []
+        f = torch.cat([f, *(c[None] for c in ctx)], 1)
+        with torch.no_grad():
+            return (self.net((f - self.stats.xm) / self.stats.xs) * self.stats.ys + self.stats.ym).reshape(CHUNK, 14)
+
+
+def rollout(env, policy: Policy, seed: int, expert=None, max_steps: int = 500, chunk_every: int = 0):
+    """One closed-loop trial from `seed`: (its row, and with an `expert` the features and the expert's action at
+    every visited state -- DAgger's labels -- else None).
+
+    `chunk_every=k > 0` labels every k-th visited state with the expert's own chunk instead: the sim state is
+    saved, the expert runs CHUNK steps from it, and the state is restored (`expert_chunk`); the labels are
+    then `[n, CHUNK * 14]` chunk targets, not single actions."""
+    u = env.unwrapped
+    _, info = env.reset(seed=seed)
+    if expert is not None:
+        expert.reset(env)
+    d0 = float(info["tip_to_goal"])
+    dmin, steps, ok = d0, 0, False
+    closed = torch.zeros(2, dtype=torch.bool)
+    grasps, fx, labels = [], [], []
+    blown_up = False
+    past = [features(u, policy.points)[0, :STATE]]  # robot state after every executed step, for --history
+    prev = torch.zeros(14)
+    while steps < max_steps and not ok:
+        f = features(u, policy.points)
+        if not torch.isfinite(f).all():  # the rope's sim state blew up (a failure, counted as such)
+            blown_up = True
+            break
+        chunk = policy.chunk(f, past, prev)
+        for act in chunk[: policy.execute]:
+            if expert is not None and (not chunk_every or steps % chunk_every == 0):
+                g = features(u, policy.points)
+                if not torch.isfinite(g).all():
+                    blown_up = True
+                    break
+                fx.append(g[0])
+                labels.append(expert_chunk(env, expert) if chunk_every else expert.act(env).reshape(-1).cpu())
+            now = act[[6, 13]] < 0
+            for arm in torch.nonzero(now & ~closed).reshape(-1).tolist():  # a close command: where is the TCP?
+                tcp = u.ee_poses()[0, arm, :3]
+                line = u.rope.centreline()[0]
+                k = int(torch.linalg.norm(line[:, :2] - tcp[:2], dim=-1).argmin())
+                grasps.append(dict(step=steps, arm=arm, dxy=float(torch.linalg.norm(line[k, :2] - tcp[:2])),
+                                   dz=float(tcp[2] - line[k, 2])))  # fmt: skip
+            closed = now
+            _, _, _, _, info = env.step(act[None])
+            steps += 1
+            past.append(u.robot_state().float().cpu()[0])
+            prev = act
+            dmin = min(dmin, float(info["tip_to_goal"]))
+            ok = bool(info["success"])
+            if ok or steps >= max_steps:
+                break
+        if blown_up:
+            break
+    row = dict(seed=seed, success=ok, steps=steps, tip_start=d0, tip_min=dmin, blown_up=blown_up, grasps=grasps)
+    if expert is None:
+        return row, None
+    return row, (torch.stack(fx).numpy(), torch.stack(labels).numpy()) if fx else (None, None)
+
+
+def expert_chunk(env, expert) -> torch.Tensor:
+    """The expert's own next CHUNK actions from the current state, flattened; the sim state (and the step
+    counter) is restored afterwards, so the trial goes on from where it was. For a state-feedback expert only:
+    a scripted one's subgoal counter would advance."""
+    u = env.unwrapped
+    state, elapsed = u.get_state_dict(), u._elapsed_steps.clone()
+    acts = []
+    for _ in range(CHUNK):
+        a = expert.act(env)
+        acts.append(a.reshape(-1).cpu())
+        u.step(a)
+    u.set_state_dict(state)
+    u._elapsed_steps[:] = elapsed
+    return torch.cat(acts)
+
+
+def chunk_targets(actions: np.ndarray) -> np.ndarray:
+    """Per frame the next CHUNK actions, padded with the last (the episode's end holds still)."""
+    pad = np.concatenate([actions, np.repeat(actions[-1:], CHUNK, 0)], 0)
+    return np.stack([pad[i : i + CHUNK] for i in range(len(actions))]).reshape(len(actions), -1)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--data", type=Path)
     p.add_argument("--collect", type=int, default=0, help="record this many state-only oracle demos instead")
     p.add_argument("--out", required=True, type=Path)
+    p.add_argument(
+        "--expert",
+        choices=("oracle", "reactive"),
+        default="oracle",
+        help="who demonstrates with --collect: the scripted oracle or reactive.py's state-feedback expert",
+    )
     p.add_argument("--steps", type=int, default=20_000)
     p.add_argument("--trials", type=int, default=30)
     p.add_argument("--execute", type=int, default=5, help="actions run per predicted chunk")
@@ -170,92 +312,39 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
 
     if a.collect:
-        x, y, lengths = collect(
-            a.collect, a.out.parent / f"demos_{a.collect}{'' if points else '_nopoints'}.npz", points
-        )
-        n_demos = int(np.load(a.out.parent / f"demos_{a.collect}{'' if points else '_nopoints'}.npz")["demonstrations"])
+        tag = ("" if points else "_nopoints") + ("" if a.expert == "oracle" else f"_{a.expert}")
+        cache = a.out.parent / f"demos_{a.collect}{tag}.npz"
+        x, y, lengths = collect(a.collect, cache, points, a.expert)
+        n_demos = int(np.load(cache)["demonstrations"])
     else:
         x, y, lengths = load(a.data, points)
         n_demos = len(list(a.data.glob("ep_*.h5")))
     x = with_context(x, y, lengths, a.history, a.stride, a.prev_action)
-    xm, xs = x.mean(0), x.std(0).clamp_min(1e-3)
-    ym, ys = y.mean(0), y.std(0).clamp_min(1e-3)
-    xn, yn = (x - xm) / xs, (y - ym) / ys
-    net = nn.Sequential(
-        nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
-        nn.Linear(512, 512), nn.GELU(), nn.Linear(512, y.shape[1]),
-    )  # fmt: skip
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.steps)
-    t0 = time.time()
+    stats = Stats.of(x, y)
+    net = make_net(x.shape[1], y.shape[1])
     loss = torch.tensor(float("nan"))
+    train_s = 0.0
     if a.eval_only:
         saved = torch.load(a.out / "probe.pt")
         net.load_state_dict(saved["net"])
-    for step in range(0 if a.eval_only else a.steps):
-        idx = torch.randint(0, len(xn), (256,))
-        xb = xn[idx] + 0.05 * torch.randn_like(xn[idx])  # small input noise: the rollouts drift off the demos
-        loss = nn.functional.mse_loss(net(xb), yn[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % 2000 == 0 or step == a.steps - 1:
-            print(f"step {step} loss {loss.item():.4f}", flush=True)
-    train_s = time.time() - t0
-    if not a.eval_only:
-        torch.save(dict(net=net.state_dict(), xm=xm, xs=xs, ym=ym, ys=ys), a.out / "probe.pt")
+    else:
+        loss, train_s = fit(net, *stats.normalise(x, y), a.steps)
+        torch.save(dict(net=net.state_dict(), **stats.__dict__), a.out / "probe.pt")
 
     from topovla_ms.splits import first_seed
     from topovla_ms.tasks import make_env
 
     env = make_env("rope_pulling", num_envs=1, obs_mode="none", sim_backend="physx_cpu")
-    u = env.unwrapped
     s0 = first_seed("evaluate", "val")
+    policy = Policy(net, stats, points, a.execute, a.history, a.stride, a.prev_action)
     rows = []
-    net.eval()
     for i in range(a.trials):
-        _, info = env.reset(seed=s0 + i)
-        d0 = float(info["tip_to_goal"])
-        dmin, steps, ok = d0, 0, False
-        closed = torch.zeros(2, dtype=torch.bool)
-        grasps = []
-        blown_up = False
-        past = [features(u, points)[0, :STATE]]  # robot state after every executed step, for --history
-        prev = torch.zeros(14)
-        while steps < 500 and not ok:
-            f = features(u, points)
-            if not torch.isfinite(f).all():  # the rope's sim state blew up (a failure, counted as such)
-                blown_up = True
-                break
-            ctx = [past[max(len(past) - 1 - j * a.stride, 0)] for j in range(1, a.history + 1)]
-            ctx += [prev] if a.prev_action else []
-            f = torch.cat([f, *(c[None] for c in ctx)], 1)
-            with torch.no_grad():
-                chunk = (net((f - xm) / xs) * ys + ym).reshape(CHUNK, 14)
-            for act in chunk[: a.execute]:
-                now = act[[6, 13]] < 0
-                for arm in torch.nonzero(now & ~closed).reshape(-1).tolist():  # a close command: where is the TCP?
-                    tcp = u.ee_poses()[0, arm, :3]
-                    line = u.rope.centreline()[0]
-                    k = int(torch.linalg.norm(line[:, :2] - tcp[:2], dim=-1).argmin())
-                    grasps.append(dict(step=steps, arm=arm, dxy=float(torch.linalg.norm(line[k, :2] - tcp[:2])),
-                                       dz=float(tcp[2] - line[k, 2])))  # fmt: skip
-                closed = now
-                _, _, _, _, info = env.step(act[None])
-                steps += 1
-                past.append(u.robot_state().float().cpu()[0])
-                prev = act
-                dmin = min(dmin, float(info["tip_to_goal"]))
-                ok = bool(info["success"])
-                if ok or steps >= 500:
-                    break
-        row = dict(seed=s0 + i, success=ok, steps=steps, tip_start=d0, tip_min=dmin, blown_up=blown_up)
-        rows.append({**row, "grasps": grasps})
+        rows.append(rollout(env, policy, s0 + i)[0])
         print(json.dumps(rows[-1]), flush=True)
     n_ok = sum(r["success"] for r in rows)
     summary = dict(
         inputs="state+goal+rope_points" if points else "state+goal",
+        expert=a.expert if a.collect else "oracle (pipeline data)",
         demonstrations=n_demos,
         frames=len(x),
         steps=a.steps,

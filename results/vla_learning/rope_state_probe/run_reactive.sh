@@ -1,0 +1,20 @@
+#!/bin/bash
+# Issue 13: the state-feedback Rope expert (reactive.py) as demonstrator and as DAgger's labeller.
+# 1. the expert alone on 30 validation nominal starts; 2. BC on 80 / 160 of its state-only demonstrations
+# (collect-block seeds 0-159, 20,000 / 10,000 steps, 10 actions per chunk); 3. DAgger from the 80-demo probe:
+# labels of the next visited states (v4_reactive), the expert's own chunks from a saved sim state every 5th
+# visited state (v5_reactive_chunk, fit seeds 0 and 1), and the demonstrations-only control.
+# The image twin (pi_base on 40 of its image demonstrations) is ../rope_reactive40/run.sh.
+# Outputs under $O; the committed small files are reactive/ and dagger/v4_reactive, v5_*, control_reactive.
+set -e
+cd "$(git rev-parse --show-toplevel 2>/dev/null || echo /work/main)"
+O=${O:-/work/exp/probe}
+P=results/vla_learning/rope_state_probe
+.venv/bin/python $P/reactive.py --episodes 30 --out $O/expert_val30.jsonl
+.venv/bin/python $P/probe.py --collect 80 --expert reactive --execute 10 --steps 10000 --out $O/reactive_d80
+.venv/bin/python $P/probe.py --collect 160 --expert reactive --execute 10 --steps 20000 --out $O/reactive_d160
+D=".venv/bin/python $P/dagger.py --expert reactive --demos 80 --init $O/reactive_d80/probe.pt --steps 5000"
+$D --iterations 2 --rollouts 40 --out $O/dagger_reactive
+$D --iterations 3 --rollouts 40 --chunk-every 5 --out $O/dagger_reactive_chunk
+$D --iterations 2 --rollouts 40 --chunk-every 5 --seed 1 --out $O/dagger_reactive_chunk_s1
+$D --iterations 3 --demos-only --out $O/dagger_reactive_control
