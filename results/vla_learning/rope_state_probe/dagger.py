@@ -128,6 +128,8 @@ def main() -> None:
         p.error("--chunk-every needs --expert reactive (the shadow oracle's subgoal counter would advance)")
     if a.init is not None and not a.init.is_file():
         p.error(f"--init {a.init}: no such file")
+    if a.init is not None and torch.load(a.init).get("gripper_bce", False):
+        p.error(f"--init {a.init} was trained with --gripper-bce, which DAgger's refits do not use")
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -55,11 +55,15 @@ def load(data: Path, points: bool) -> tuple[torch.Tensor, torch.Tensor, list[int
     return torch.from_numpy(np.concatenate(xs)).float(), torch.from_numpy(np.concatenate(ys)).float(), lengths
 
 
-def collect(n: int, cache: Path, points: bool, expert: str = "oracle") -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+def collect(
+    n: int, cache: Path, points: bool, expert: str = "oracle", dart: float = 0.0, **expert_kw
+) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
     """Oracle demonstrations, states only (no rendering): features and chunk targets as `load` makes them.
 
     `expert="reactive"` records `reactive.ReactiveRopeExpert` (a function of the state) instead of the
-    scripted oracle."""
+    scripted oracle; `expert_kw` are its tolerances (`xy_tol`, `grasp_band`). `dart > 0` injects Gaussian noise
+    of that standard deviation into the executed position deltas (DART): the recorded labels stay the
+    expert's clean actions, which then show how it recovers from states just off its own path."""
     from topovla_ms.planning.oracle import make_oracle
     from topovla_ms.tasks import make_env
 
@@ -85,7 +89,7 @@ def collect(n: int, cache: Path, points: bool, expert: str = "oracle") -> tuple[
     u = env.unwrapped
     for seed in range(first, n):
         env.reset(seed=seed)
-        oracle = make_oracle(env) if expert == "oracle" else ReactiveRopeExpert()
+        oracle = make_oracle(env) if expert == "oracle" else ReactiveRopeExpert(**expert_kw)
         oracle.reset(env)
         fx, acts, success = [], [], False
         for _ in range(500):
@@ -93,6 +97,9 @@ def collect(n: int, cache: Path, points: bool, expert: str = "oracle") -> tuple[
             a = oracle.act(env)
             fx.append(f[0])
             acts.append(a.reshape(-1).cpu())
+            if dart > 0:
+                a = a.clone()
+                a[:, POS_DIMS] = (a[:, POS_DIMS] + dart * torch.randn_like(a[:, POS_DIMS])).clamp(-1, 1)
             _, _, term, trunc, info = env.step(a)
             success = bool(info["success"])
             if bool(term) or bool(trunc) or bool(torch.as_tensor(oracle.done).all()):
@@ -119,6 +126,8 @@ def features(u, points: bool) -> torch.Tensor:
 
 STATE = 32
 """The robot-state part of the features (both arms' joints and TCP poses); the history repeats it."""
+POS_DIMS = [0, 1, 2, 7, 8, 9]
+"""The two arms' TCP position deltas in the 14-d action (what `--dart` perturbs)."""
 
 
 def with_context(x: torch.Tensor, y: torch.Tensor, lengths: list[int], history: int, stride: int, prev_action: bool):
@@ -165,8 +174,22 @@ def make_net(d_in: int, d_out: int) -> nn.Module:
     )  # fmt: skip
 
 
-def fit(net: nn.Module, xn: torch.Tensor, yn: torch.Tensor, steps: int, lr: float = 1e-3) -> tuple[torch.Tensor, float]:
-    """MSE regression of the normalised chunks, AdamW + cosine schedule; (last loss, seconds)."""
+GRIP_COLS = [k * 14 + d for k in range(CHUNK) for d in (6, 13)]
+"""The gripper commands' columns in a flattened chunk target (what `--gripper-bce` classifies)."""
+
+
+def fit(
+    net: nn.Module,
+    xn: torch.Tensor,
+    yn: torch.Tensor,
+    steps: int,
+    lr: float = 1e-3,
+    grip_open: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, float]:
+    """MSE regression of the normalised chunks, AdamW + cosine schedule; (last loss, seconds).
+
+    `grip_open` (`[N, len(GRIP_COLS)]` booleans) makes the gripper columns a classification (binary cross-entropy
+    on their outputs as logits): a sharp open/close switch where a regression of it averages the two."""
     net.train()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
@@ -175,7 +198,15 @@ def fit(net: nn.Module, xn: torch.Tensor, yn: torch.Tensor, steps: int, lr: floa
     for step in range(steps):
         idx = torch.randint(0, len(xn), (256,))
         xb = xn[idx] + 0.05 * torch.randn_like(xn[idx])  # small input noise: the rollouts drift off the demos
-        loss = nn.functional.mse_loss(net(xb), yn[idx])
+        out = net(xb)
+        if grip_open is None:
+            loss = nn.functional.mse_loss(out, yn[idx])
+        else:
+            keep = torch.ones(out.shape[1], dtype=torch.bool)
+            keep[GRIP_COLS] = False
+            loss = nn.functional.mse_loss(
+                out[:, keep], yn[idx][:, keep]
+            ) + nn.functional.binary_cross_entropy_with_logits(out[:, GRIP_COLS], grip_open[idx].float())
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -189,8 +220,11 @@ def fit(net: nn.Module, xn: torch.Tensor, yn: torch.Tensor, steps: int, lr: floa
 class Policy:
     """The probe's receding-horizon controller: a chunk from the features, its first `execute` actions run."""
 
-    def __init__(self, net, stats: Stats, points: bool, execute: int, history=0, stride=5, prev_action=False):
+    def __init__(
+        self, net, stats: Stats, points: bool, execute: int, history=0, stride=5, prev_action=False, gripper_bce=False
+    ):
         self.net, self.stats, self.points, self.execute = net, stats, points, execute
+        self.gripper_bce = gripper_bce
         self.history, self.stride, self.prev_action = history, stride, prev_action
 
     def chunk(self, f: torch.Tensor, past: list[torch.Tensor], prev: torch.Tensor) -> torch.Tensor:
@@ -198,7 +232,11 @@ class Policy:
         ctx += [prev] if self.prev_action else []
         f = torch.cat([f, *(c[None] for c in ctx)], 1)
         with torch.no_grad():
-            return (self.net((f - self.stats.xm) / self.stats.xs) * self.stats.ys + self.stats.ym).reshape(CHUNK, 14)
+            out = self.net((f - self.stats.xm) / self.stats.xs)
+            chunk = out * self.stats.ys + self.stats.ym
+            if self.gripper_bce:
+                chunk[:, GRIP_COLS] = torch.where(out[:, GRIP_COLS] > 0, 1.0, -1.0)
+            return chunk.reshape(CHUNK, 14)
 
 
 def rollout(env, policy: Policy, seed: int, expert=None, max_steps: int = 500, chunk_every: int = 0):
@@ -290,6 +328,12 @@ def main() -> None:
         default="oracle",
         help="who demonstrates with --collect: the scripted oracle or reactive.py's state-feedback expert",
     )
+    p.add_argument("--expert-xy-tol", type=float, help="reactive expert: descend / close within this xy error (m)")
+    p.add_argument("--expert-grasp-band", type=float, help="reactive expert: close this far above the link (m)")
+    p.add_argument("--dart", type=float, default=0.0, help="reactive expert: noise std on the executed position deltas")
+    p.add_argument(
+        "--gripper-bce", action="store_true", help="classify the gripper commands instead of regressing them"
+    )
     p.add_argument("--steps", type=int, default=20_000)
     p.add_argument("--trials", type=int, default=30)
     p.add_argument("--execute", type=int, default=5, help="actions run per predicted chunk")
@@ -304,6 +348,16 @@ def main() -> None:
         p.error(f"--data must be a dataset folder with ep_*.h5 episodes (got {a.data}), or pass --collect N")
     if a.history < 0 or a.stride < 1 or a.execute < 1 or a.execute > CHUNK:
         p.error(f"--history >= 0, --stride >= 1 and 1 <= --execute <= {CHUNK} required")
+    loose = a.expert_xy_tol is not None or a.expert_grasp_band is not None
+    if (loose or a.dart) and a.expert != "reactive":
+        p.error("--expert-xy-tol / --expert-grasp-band / --dart need --expert reactive")
+    if not a.dart >= 0:
+        p.error(f"--dart must be >= 0, got {a.dart}")
+    if loose:
+        try:
+            ReactiveRopeExpert(a.expert_xy_tol, a.expert_grasp_band)
+        except ValueError as e:
+            p.error(str(e))
     if a.eval_only and not (a.out / "probe.pt").is_file():
         p.error(f"--eval-only needs {a.out / 'probe.pt'} from an earlier run")
     torch.manual_seed(a.seed)
@@ -313,8 +367,10 @@ def main() -> None:
 
     if a.collect:
         tag = ("" if points else "_nopoints") + ("" if a.expert == "oracle" else f"_{a.expert}")
+        kw = dict(xy_tol=a.expert_xy_tol, grasp_band=a.expert_grasp_band) if loose else {}
+        tag += "".join(f"_{k}{v:g}" for k, v in kw.items() if v is not None) + (f"_dart{a.dart:g}" if a.dart else "")
         cache = a.out.parent / f"demos_{a.collect}{tag}.npz"
-        x, y, lengths = collect(a.collect, cache, points, a.expert)
+        x, y, lengths = collect(a.collect, cache, points, a.expert, a.dart, **kw)
         n_demos = int(np.load(cache)["demonstrations"])
     else:
         x, y, lengths = load(a.data, points)
@@ -327,16 +383,19 @@ def main() -> None:
     if a.eval_only:
         saved = torch.load(a.out / "probe.pt")
         net.load_state_dict(saved["net"])
+        if bool(saved.get("gripper_bce", False)) != a.gripper_bce:
+            p.error(f"{a.out / 'probe.pt'} was trained with gripper_bce={saved.get('gripper_bce', False)}")
     else:
-        loss, train_s = fit(net, *stats.normalise(x, y), a.steps)
-        torch.save(dict(net=net.state_dict(), **stats.__dict__), a.out / "probe.pt")
+        grip_open = y[:, GRIP_COLS] > 0 if a.gripper_bce else None
+        loss, train_s = fit(net, *stats.normalise(x, y), a.steps, grip_open=grip_open)
+        torch.save(dict(net=net.state_dict(), gripper_bce=a.gripper_bce, **stats.__dict__), a.out / "probe.pt")
 
     from topovla_ms.splits import first_seed
     from topovla_ms.tasks import make_env
 
     env = make_env("rope_pulling", num_envs=1, obs_mode="none", sim_backend="physx_cpu")
     s0 = first_seed("evaluate", "val")
-    policy = Policy(net, stats, points, a.execute, a.history, a.stride, a.prev_action)
+    policy = Policy(net, stats, points, a.execute, a.history, a.stride, a.prev_action, a.gripper_bce)
     rows = []
     for i in range(a.trials):
         rows.append(rollout(env, policy, s0 + i)[0])
@@ -352,6 +411,7 @@ def main() -> None:
         history=a.history,
         stride=a.stride,
         prev_action=a.prev_action,
+        gripper_bce=a.gripper_bce,
         train_s=round(train_s, 1),
         split="val",
         trials=a.trials,

@@ -56,7 +56,14 @@ class ReactiveRopeExpert:
     subgoal_names = ["approach", "hold"]
     """Not subgoals to sequence: the phase each step's state put the active arm in (the recorder's label)."""
 
-    def __init__(self):
+    def __init__(self, xy_tol: float | None = None, grasp_band: float | None = None):
+        """`xy_tol` / `grasp_band` override the class defaults (a looser, learner-aware expert)."""
+        if xy_tol is not None:
+            self.xy_tol = float(xy_tol)
+        if grasp_band is not None:
+            self.grasp_band = float(grasp_band)
+        if not (self.xy_tol > 0 and self.grasp_band > 0):
+            raise ValueError(f"xy_tol and grasp_band must be > 0, got {self.xy_tol} and {self.grasp_band}")
         self.controller = CartesianController()
         self.misses = 0
         self.early = 0
@@ -183,13 +190,13 @@ class ReactiveRopeExpert:
         return self.controller(env, pose_from_rot(target_pos, rot), grip, speed)
 
 
-def drive(episodes: int, seed: int, out: Path | None = None, max_steps: int = 500) -> list[dict]:
+def drive(episodes: int, seed: int, out: Path | None = None, max_steps: int = 500, **expert_kw) -> list[dict]:
     """Run the expert alone from `episodes` nominal starts: success, steps, misses per trial (each row appended
-    to `out` as it finishes, so a killed run keeps its trials)."""
+    to `out` as it finishes, so a killed run keeps its trials; a blown-up rope ends its trial as a failure)."""
     from topovla_ms.tasks import make_env
 
     env = make_env("rope_pulling", num_envs=1, obs_mode="none", sim_backend="physx_cpu")
-    expert = ReactiveRopeExpert()
+    expert = ReactiveRopeExpert(**expert_kw)
     rows = []
     if out is not None:
         out.write_text("")
@@ -197,13 +204,17 @@ def drive(episodes: int, seed: int, out: Path | None = None, max_steps: int = 50
         _, info = env.reset(seed=seed + i)
         expert.reset(env)
         d0, ok, steps = float(info["tip_to_goal"]), False, 0
-        dmin = d0
+        dmin, blown_up = d0, False
         while steps < max_steps and not ok:
+            if not torch.isfinite(env.unwrapped.rope.centreline()).all():  # the rope's sim state blew up: a failure
+                blown_up = True
+                break
             _, _, _, _, info = env.step(expert.act(env))
             steps += 1
             ok = bool(info["success"])
             dmin = min(dmin, float(info["tip_to_goal"]))
-        rows.append(dict(seed=seed + i, success=ok, steps=steps, misses=expert.misses, tip_start=d0, tip_min=dmin))
+        rows.append(dict(seed=seed + i, success=ok, steps=steps, misses=expert.misses, tip_start=d0, tip_min=dmin,
+                         blown_up=blown_up))  # fmt: skip
         print(json.dumps(rows[-1]), flush=True)
         if out is not None:
             with out.open("a") as f:
@@ -218,9 +229,19 @@ def main() -> None:
     p.add_argument("--out", type=Path, help="write the trials here (jsonl)")
     p.add_argument("--collect-to", type=Path, help="record image demonstrations into this dataset folder instead")
     p.add_argument("--image-size", type=int, default=128)
+    p.add_argument(
+        "--xy-tol", type=float, help=f"descend / close within this xy error (m; default {ReactiveRopeExpert.xy_tol})"
+    )
+    p.add_argument(
+        "--grasp-band", type=float, help=f"close this far above the link (m; default {ReactiveRopeExpert.grasp_band})"
+    )
     a = p.parse_args()
     if a.episodes < 1 or a.image_size < 1:
         p.error(f"--episodes and --image-size must be >= 1, got {a.episodes} and {a.image_size}")
+    try:
+        ReactiveRopeExpert(a.xy_tol, a.grasp_band)
+    except ValueError as e:
+        p.error(str(e))
     if a.collect_to is not None:
         from topovla_ms.collect import CollectConfig, collect
         from topovla_ms.config import load_config
@@ -229,10 +250,10 @@ def main() -> None:
         overrides = dict(episodes=a.episodes, seed=a.seed, out=str(a.collect_to), resume=True, progress=False,
                          image_size=[a.image_size, a.image_size])  # fmt: skip
         cfg = load_config(CollectConfig, root / "configs/collect/rope_pulling.yaml", overrides)
-        s = collect(cfg, oracle_factory=lambda env: ReactiveRopeExpert())
+        s = collect(cfg, oracle_factory=lambda env: ReactiveRopeExpert(a.xy_tol, a.grasp_band))
         print(f"{s.total_successful}/{s.total_episodes} successful episodes in {a.collect_to}", file=sys.stderr)
         return
-    rows = drive(a.episodes, a.seed, a.out)
+    rows = drive(a.episodes, a.seed, a.out, xy_tol=a.xy_tol, grasp_band=a.grasp_band)
     ok = sum(r["success"] for r in rows)
     print(f"{ok}/{len(rows)} successful", file=sys.stderr)
 

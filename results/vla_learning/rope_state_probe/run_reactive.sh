@@ -18,3 +18,14 @@ $D --iterations 2 --rollouts 40 --out $O/dagger_reactive
 $D --iterations 3 --rollouts 40 --chunk-every 5 --out $O/dagger_reactive_chunk
 $D --iterations 2 --rollouts 40 --chunk-every 5 --seed 1 --out $O/dagger_reactive_chunk_s1
 $D --iterations 3 --demos-only --out $O/dagger_reactive_control
+# 4. a learner-aware expert: looser tolerances (descend / close within XY of the link, close within BAND above it)
+#    alone on the 30 validation starts, then BC on 160 of its demonstrations (as reactive_d160)
+for t in "0.015 0.01" "0.02 0.012" "0.03 0.02"; do
+  set -- $t
+  .venv/bin/python $P/reactive.py --episodes 30 --xy-tol $1 --grasp-band $2 --out $O/expert_val30_xy$1_b$2.jsonl
+done
+for t in "0.015 0.01" "0.02 0.012"; do
+  set -- $t
+  .venv/bin/python $P/probe.py --collect 160 --expert reactive --expert-xy-tol $1 --expert-grasp-band $2 \
+    --execute 10 --steps 20000 --out $O/reactive_xy$1_d160
+done
