@@ -5,7 +5,8 @@
 # labels of the next visited states (v4_reactive), the expert's own chunks from a saved sim state every 5th
 # visited state (v5_reactive_chunk, fit seeds 0 and 1), and the demonstrations-only control.
 # The image twin (pi_base on 40 of its image demonstrations) is ../rope_reactive40/run.sh.
-# Outputs under $O; the committed small files are reactive/ and dagger/v4_reactive, v5_*, control_reactive.
+# Outputs under $O; the committed small files are reactive/ (4-5: reactive/xy*_d160, dart0.05_d160) and
+# dagger/v4_reactive, v5_*, control_reactive, oracle_bce/ (6).
 set -e
 cd "$(git rev-parse --show-toplevel 2>/dev/null || echo /work/main)"
 O=${O:-/work/exp/probe}
@@ -29,3 +30,8 @@ for t in "0.015 0.01" "0.02 0.012"; do
   .venv/bin/python $P/probe.py --collect 160 --expert reactive --expert-xy-tol $1 --expert-grasp-band $2 \
     --execute 10 --steps 20000 --out $O/reactive_xy$1_d160
 done
+# 5. DART: the default expert demonstrates with Gaussian noise (std 0.05 action units = 5 mm) on its executed
+#    position deltas, its clean actions recorded; 6. the gripper classified (--gripper-bce) on 160 oracle demos
+#    (the twin of history/exec10)
+.venv/bin/python $P/probe.py --collect 160 --expert reactive --dart 0.05 --execute 10 --steps 20000 --out $O/reactive_dart0.05_d160
+.venv/bin/python $P/probe.py --collect 160 --gripper-bce --execute 10 --steps 20000 --out $O/oracle_bce_d160
