@@ -33,12 +33,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 import probe  # noqa: E402
-from reactive import ReactiveRopeExpert  # noqa: E402
+from reactive import HOLD_WIDTH, ReactiveRopeExpert  # noqa: E402
 
 from topovla_ms.planning.rope_pulling_oracle import CYCLE, RopePullingOracle  # noqa: E402
 
-HOLD_WIDTH = (0.01, 0.035)
-"""Finger gap (m) of a gripper closed on the rope (~0.022); below it the gripper closed on nothing."""
 HOLD_DIST = 0.03
 """Grasped link to TCP distance (m) within which the rope counts as held (~0.002 when the oracle holds it)."""
 ROLLOUT_SEED = 5_000

@@ -195,6 +195,9 @@ def fit(
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     t0 = time.time()
     loss = torch.tensor(float("nan"))
+    regressed = torch.ones(yn.shape[1], dtype=torch.bool)  # the columns the MSE covers
+    if grip_open is not None:
+        regressed[GRIP_COLS] = False
     for step in range(steps):
         idx = torch.randint(0, len(xn), (256,))
         xb = xn[idx] + 0.05 * torch.randn_like(xn[idx])  # small input noise: the rollouts drift off the demos
@@ -202,10 +205,8 @@ def fit(
         if grip_open is None:
             loss = nn.functional.mse_loss(out, yn[idx])
         else:
-            keep = torch.ones(out.shape[1], dtype=torch.bool)
-            keep[GRIP_COLS] = False
             loss = nn.functional.mse_loss(
-                out[:, keep], yn[idx][:, keep]
+                out[:, regressed], yn[idx][:, regressed]
             ) + nn.functional.binary_cross_entropy_with_logits(out[:, GRIP_COLS], grip_open[idx].float())
         opt.zero_grad()
         loss.backward()

@@ -35,6 +35,7 @@ from topovla_ms.planning.rope_pulling_oracle import RopePullingOracle as O
 from topovla_ms.tasks.rope_pulling import top_down_rot
 
 HOLD_WIDTH = (0.01, 0.035)
+"""Finger gap (m) of a gripper closed on the rope (~0.022); below it the gripper closed on nothing."""
 HOLD_DIST = 0.015
 
 
