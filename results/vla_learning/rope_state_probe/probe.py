@@ -113,7 +113,10 @@ def collect(
         lengths.append(len(act))
         print(f"demo {seed}: {len(act)} steps ({ok} successful)", flush=True)
     x, y = np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
-    np.savez(cache, x=x, y=y, demonstrations=ok, lengths=np.array(lengths))
+    tmp = cache.with_name(cache.name + ".tmp")  # written whole, then renamed: a crash leaves no half cache
+    with open(tmp, "wb") as fh:
+        np.savez(fh, x=x, y=y, demonstrations=ok, lengths=np.array(lengths))
+    tmp.replace(cache)
     return torch.from_numpy(x), torch.from_numpy(y), lengths
 
 

@@ -1,0 +1,82 @@
+"""Success of the state probe against the number of demonstrations (issue 13, `run_scale.sh`): table and PNG.
+
+    python results/vla_learning/rope_state_probe/plot_scale.py [DIR]   # DIR: this folder (default)
+
+Reads `scale/d<N>_s<seed>/summary.json` and part 6's `oracle_bce/s<seed>/summary.json` (160 demonstrations),
+prints one row per demonstration count (successes per fit, mean +- sd over fits, pooled rate and its Wilson
+95 % interval) and writes `scale.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return c - h, c + h
+
+
+def runs(root: Path) -> dict[int, list[dict]]:
+    """{requested demonstration count: [summary of each fit seed]}"""
+    out: dict[int, list[dict]] = {}
+    for f in sorted(root.glob("scale/d*_s*/summary.json")):
+        n = int(re.match(r"d(\d+)_s\d+", f.parent.name).group(1))
+        out.setdefault(n, []).append(json.loads(f.read_text()))
+    bce160 = [json.loads(f.read_text()) for f in sorted(root.glob("oracle_bce/s*/summary.json"))]
+    if bce160:
+        out.setdefault(160, []).extend(bce160)
+    return dict(sorted(out.items()))
+
+
+def main() -> None:
+    root = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).parent
+    table = runs(root)
+    if not table:
+        raise SystemExit(f"no scale/d*_s*/summary.json under {root}: run run_scale.sh first")
+    print("| demonstrations (successful / frames) | fits | successes (30 each) | mean +- sd | pooled [95 % CI] |")
+    print("| --- | --- | --- | --- | --- |")
+    xs, means, sds, lo, hi = [], [], [], [], []
+    for n, rows in table.items():
+        rates = [r["successes"] / r["trials"] for r in rows]
+        k, t = sum(r["successes"] for r in rows), sum(r["trials"] for r in rows)
+        m = sum(rates) / len(rates)
+        sd = math.sqrt(sum((x - m) ** 2 for x in rates) / (len(rates) - 1)) if len(rates) > 1 else 0.0
+        a, b = wilson(k, t)
+        xs.append(n), means.append(m), sds.append(sd), lo.append(a), hi.append(b)
+        print(
+            f"| {n} ({rows[0]['demonstrations']} / {rows[0]['frames']:,}) | {len(rows)} | "
+            f"{', '.join(str(r['successes']) for r in rows)} | {100 * m:.0f} +- {100 * sd:.0f} % | "
+            f"{k}/{t} = {100 * k / t:.0f} % [{100 * a:.0f}, {100 * b:.0f}] |"
+        )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
+    ax.fill_between(xs, [100 * v for v in lo], [100 * v for v in hi], alpha=0.2, label="pooled 95 % CI")
+    m100, sd100 = [100 * v for v in means], [100 * v for v in sds]
+    ax.errorbar(xs, m100, sd100, marker="o", capsize=3, label="mean +- sd over fits")
+    ax.axhline(50, color="k", ls="--", lw=0.8, label="issue 13 target (pixels)")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(xs, [str(x) for x in xs])
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("oracle demonstrations")
+    ax.set_ylabel("success, 30 validation starts (%)")
+    ax.set_title("Rope Pulling, privileged-state BC (classified gripper)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(root / "scale.png")
+    print(f"wrote {root / 'scale.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+#!/bin/bash
+# Issue 13, part 7: how many demonstrations does behaviour cloning of the Rope oracle need with the rope's
+# exact state? The probe with the classified gripper (--gripper-bce, the best probe of part 6) on 40, 160,
+# 320 and 640 state-only oracle demonstrations (collect-block seeds 0..N-1), three fit seeds each, 20,000
+# steps, 10 actions per chunk, the 30 validation nominal starts. 160 is part 6's oracle_bce/ (not rerun).
+# Two jobs side by side (one per core); the second waits for the first's caches before fitting on them.
+# Outputs under $O; the committed small files are scale/d<N>_s<seed>/{summary.json,trials.jsonl}.
+set -e
+cd "$(git rev-parse --show-toplevel 2>/dev/null || echo /work/main)"
+O=${O:-/work/exp/probe}
+P=results/vla_learning/rope_state_probe
+PY=.venv/bin/python
+mkdir -p "$O/scale"
+fit() {  # fit N SEED
+  [ -f "$O/scale/d$1_s$2/summary.json" ] && return 0  # resumable: a finished fit is kept
+  $PY $P/probe.py --collect "$1" --gripper-bce --execute 10 --steps 20000 --seed "$2" --out "$O/scale/d$1_s$2" \
+    > "$O/scale_d$1_s$2.log" 2>&1
+}
+cache() {  # cache N: collect (or extend a smaller cache to) N demonstrations, no fit; where probe.py looks
+  [ -f "$O/scale/demos_$1.npz" ] && return 0
+  (cd $P && ../../../$PY -c "from pathlib import Path; import probe; probe.collect($1, Path('$O/scale/demos_$1.npz'), True)") \
+    > "$O/collect_$1.log" 2>&1
+}
+job_a() {
+  cache 320; fit 320 0
+  cache 640; fit 640 0; fit 640 1
+}
+job_b() {
+  fit 40 0; fit 40 1; fit 40 2
+  until [ -f "$O/scale/demos_320.npz" ]; do sleep 30; done
+  fit 320 1; fit 320 2
+  until [ -f "$O/scale/demos_640.npz" ]; do sleep 30; done
+  fit 640 2
+}
+job_a & job_b; wait
