@@ -33,3 +33,16 @@ job_b() {
   fit 640 2
 }
 job_a & job_b; wait
+# The training budget at 640 demonstrations: the same probe at 375 / 2,500 / 5,000 steps of batch 256 (96 k
+# samples: what the pixel recipe's 3,000 steps of batch 32 see; then 0.64 M, 1.28 M; 20,000 steps: 5.1 M), two
+# fit seeds each; files budget/d640_steps<k>_s<seed>/.
+budget() {  # budget STEPS SEED
+  [ -f "$O/budget/d640_steps$1_s$2/summary.json" ] && return 0
+  $PY $P/probe.py --collect 640 --gripper-bce --execute 10 --steps "$1" --seed "$2" --out "$O/budget/d640_steps$1_s$2" \
+    > "$O/budget_d640_steps$1_s$2.log" 2>&1
+}
+mkdir -p "$O/budget"
+ln -sf "$O/scale/demos_640.npz" "$O/budget/demos_640.npz"  # probe.py reads OUT/../demos_640.npz
+(budget 375 0; budget 2500 0; budget 5000 0) & (budget 375 1; budget 2500 1; budget 5000 1); wait
+# Two more fit seeds at 640 demonstrations (their three fits spread from 13 to 23 of 30).
+(fit 640 3) & (fit 640 4); wait
