@@ -17,14 +17,7 @@ import re
 import sys
 from pathlib import Path
 
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return c - h, c + h
-
+from topovla_ms.tables import Cell
 
 STALL = 0.02
 """A trial whose rope tip never gets this much (m) closer to the goal never moved the rope."""
@@ -48,8 +41,13 @@ def pixel_points() -> list[tuple[int, int, int]]:
 
 def load_fit(summary: Path) -> dict:
     """A fit's summary, with `stalls`: its trials that never move the rope (from `trials.jsonl`)."""
-    row = json.loads(summary.read_text())
-    trials = [json.loads(t) for t in (summary.parent / "trials.jsonl").read_text().splitlines() if t.strip()]
+    try:
+        row = json.loads(summary.read_text())
+        trials = [json.loads(t) for t in (summary.parent / "trials.jsonl").read_text().splitlines() if t.strip()]
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"{summary.parent}: unreadable fit ({e}); rerun it with run_scale.sh") from e
+    if len(trials) != row.get("trials"):
+        raise SystemExit(f"{summary.parent}: {len(trials)} rows in trials.jsonl, summary.json says {row.get('trials')}")
     row["stalls"] = sum(t["tip_start"] - t["tip_min"] < STALL for t in trials)
     return row
 
@@ -78,11 +76,10 @@ def main() -> None:
     print("| --- | --- | --- | --- | --- | --- |")
     xs, means, sds, lo, hi = [], [], [], [], []
     for n, rows in table.items():
-        rates = [r["successes"] / r["trials"] for r in rows]
-        k, t = sum(r["successes"] for r in rows), sum(r["trials"] for r in rows)
-        m = sum(rates) / len(rates)
-        sd = math.sqrt(sum((x - m) ** 2 for x in rates) / (len(rates) - 1)) if len(rates) > 1 else 0.0
-        a, b = wilson(k, t)
+        cell = Cell([(r["successes"], r["trials"]) for r in rows])
+        m, sd = cell.mean(), cell.spread()
+        sd = 0.0 if math.isnan(sd) else sd  # one fit: no spread
+        k, t, (a, b) = cell.pooled()
         xs.append(n), means.append(m), sds.append(sd), lo.append(a), hi.append(b)
         print(
             f"| {n} ({rows[0]['demonstrations']} / {rows[0]['frames']:,}) | {len(rows)} | "
@@ -90,15 +87,14 @@ def main() -> None:
             f"{k}/{t} = {100 * k / t:.0f} % [{100 * a:.0f}, {100 * b:.0f}] | "
             f"{', '.join(str(r['stalls']) for r in rows)} |"
         )
-    budget: dict[int, list[dict]] = {}
-    for f in sorted(root.glob("budget/d640_steps*_s*/summary.json")):
-        budget.setdefault(int(re.match(r"d640_steps(\d+)_s\d+", f.parent.name).group(1)), []).append(load_fit(f))
-    if budget and 640 in table:
-        budget.setdefault(20_000, []).extend(table[640])
+    budget: dict[int, list[dict]] = {}  # every fit at 640 demonstrations, by its training steps
+    for r in table.get(640, []) + [load_fit(f) for f in sorted(root.glob("budget/d640_steps*_s*/summary.json"))]:
+        budget.setdefault(int(r["steps"]), []).append(r)
+    if len(budget) > 1:
         print("\n| steps of batch 256 (samples), 640 demonstrations | fits | successes (30 each) | pooled |")
         print("| --- | --- | --- | --- |")
         for steps, rows in sorted(budget.items()):
-            k, t = sum(r["successes"] for r in rows), sum(r["trials"] for r in rows)
+            k, t, _ = Cell([(r["successes"], r["trials"]) for r in rows]).pooled()
             print(
                 f"| {steps:,} ({256 * steps / 1e6:.2g} M) | {len(rows)} | "
                 f"{', '.join(str(r['successes']) for r in rows)} | {k}/{t} = {100 * k / t:.0f} % |"

@@ -18,21 +18,23 @@ fit() {  # fit N SEED
 }
 cache() {  # cache N: collect (or extend a smaller cache to) N demonstrations, no fit; where probe.py looks
   [ -f "$O/scale/demos_$1.npz" ] && return 0
-  (cd $P && ../../../$PY -c "from pathlib import Path; import probe; probe.collect($1, Path('$O/scale/demos_$1.npz'), True)") \
-    > "$O/collect_$1.log" 2>&1
+  $PY -c "import sys; sys.path.insert(0, '$P'); from pathlib import Path; import probe
+probe.collect($1, Path('$O/scale/demos_$1.npz'), True)" > "$O/collect_$1.log" 2>&1
 }
 job_a() {
   cache 320; fit 320 0
   cache 640; fit 640 0; fit 640 1
 }
+wait_for() {  # wait_for CACHE: until job_a has written it (give up if job_a died without it)
+  until [ -f "$1" ]; do kill -0 "$A" 2>/dev/null || { echo "job_a stopped before $1" >&2; exit 1; }; sleep 30; done
+}
 job_b() {
   fit 40 0; fit 40 1; fit 40 2
-  until [ -f "$O/scale/demos_320.npz" ]; do sleep 30; done
-  fit 320 1; fit 320 2
-  until [ -f "$O/scale/demos_640.npz" ]; do sleep 30; done
-  fit 640 2
+  wait_for "$O/scale/demos_320.npz"; fit 320 1; fit 320 2
+  wait_for "$O/scale/demos_640.npz"; fit 640 2
 }
-job_a & job_b; wait
+job_a & A=$!
+job_b; wait $A
 # The training budget at 640 demonstrations: the same probe at 375 / 2,500 / 5,000 steps of batch 256 (96 k
 # samples: what the pixel recipe's 3,000 steps of batch 32 see; then 0.64 M, 1.28 M; 20,000 steps: 5.1 M), two
 # fit seeds each; files budget/d640_steps<k>_s<seed>/.
